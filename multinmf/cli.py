@@ -1,0 +1,188 @@
+"""Command line: ``multinmf segment`` and ``multinmf compare``.
+
+Bad input ends with one line ``multinmf: error: <file>: <problem>`` on stderr and exit code 2;
+no traceback, and no output file is created.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+from typing import Sequence
+
+from . import __version__
+from .errors import MultinmfError, ParameterError
+
+EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_INTERRUPTED = 0, 1, 2, 130
+
+
+def _k_list(text: str) -> list[int]:
+    try:
+        values = [int(part) for part in text.split(",")]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"-k takes integers such as 5 or 4,6,8, got {text!r}") from None
+    if any(v < 1 for v in values):
+        raise argparse.ArgumentTypeError(f"-k values must be at least 1, got {text!r}")
+    return values
+
+
+def _non_negative(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not value >= 0 or value == float("inf"):
+        raise argparse.ArgumentTypeError(f"expected a non-negative finite number, got {text!r}")
+    return value
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
+    return value
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="multinmf", description="Sparse-NMF mesh segmentation.")
+    parser.add_argument("--version", action="version", version=f"multinmf {__version__}")
+    commands = parser.add_subparsers(dest="command", required=True)
+
+    seg = commands.add_parser("segment", help="segment a mesh into k parts")
+    seg.add_argument("input", type=Path, help="mesh file (OFF, PLY, OBJ, STL, GLB)")
+    seg.add_argument("-k", "--n-segments", dest="k", type=_k_list, required=True,
+                     help="number of segments, or a list such as 4,6,8 (one output set per k)")
+    seg.add_argument("-o", "--output", type=Path, required=True, help="coloured PLY to write")
+    seg.add_argument("--seg", type=Path, help="write labels, one per input face (.seg)")
+    seg.add_argument("--json", help="write a JSON summary ('-' for stdout)")
+    seg.add_argument("--memberships", type=Path, help="write soft memberships (k x faces float32 .npy)")
+    seg.add_argument("--split-dir", type=Path, help="write one mesh per segment into this directory")
+    seg.add_argument("--method", default="nmf", choices=["nmf"])
+    seg.add_argument("--resolution", default="full", choices=["full"])
+    seg.add_argument("--solver", default="hals", choices=["hals", "anls"])
+    seg.add_argument("--affinity", default="reciprocal", choices=["reciprocal", "gaussian"])
+    seg.add_argument("--delta", type=_non_negative, default=0.03, help="geodesic weight (default 0.03)")
+    seg.add_argument("--eta", type=_non_negative, default=0.15, help="convex-edge angular weight (0.15)")
+    seg.add_argument("--sparsity", type=_non_negative, help="L1 penalty λ on memberships")
+    seg.add_argument("--mu", type=_non_negative, help="Frobenius penalty μ on the basis")
+    seg.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    seg.add_argument("--threads", type=_positive_int, help="cap BLAS threads")
+    seg.add_argument("--max-memory", default="4GiB", help="memory budget (default 4GiB)")
+    seg.add_argument("--quiet", action="store_true", help="no progress or messages on stderr")
+
+    cmp_ = commands.add_parser("compare", help="benchmark metrics of two segmentations of a mesh")
+    cmp_.add_argument("mesh", type=Path)
+    cmp_.add_argument("seg_a", type=Path, help="evaluated segmentation (.seg)")
+    cmp_.add_argument("seg_b", type=Path, help="reference segmentation (.seg)")
+    cmp_.add_argument("--json", help="also write the metrics as JSON ('-' for stdout only)")
+    return parser
+
+
+def _outputs_for_k(args: argparse.Namespace, k: int, several: bool) -> dict[str, Path | str | None]:
+    def with_k(path: Path | None) -> Path | None:
+        if path is None or not several:
+            return path
+        return path.with_name(f"{path.stem}_k{k}{path.suffix}")
+
+    json_path = args.json if args.json in (None, "-") else with_k(Path(args.json))
+    split_dir = None if args.split_dir is None else (args.split_dir / f"k{k}" if several else args.split_dir)
+    return {"ply": with_k(args.output), "seg": with_k(args.seg), "json": json_path,
+            "memberships": with_k(args.memberships), "split_dir": split_dir}
+
+
+def _check_output_paths(args: argparse.Namespace, outputs: list[dict]) -> None:
+    source = args.input.resolve()
+    for out in outputs:
+        for key, path in out.items():
+            if path is None or path == "-" or key == "split_dir":
+                continue
+            path = Path(path)
+            if path.resolve() == source:
+                raise ParameterError(f"{path}: output would overwrite the input mesh")
+            parent = path.parent if str(path.parent) else Path(".")
+            if not parent.is_dir():
+                raise ParameterError(f"{path}: output directory {parent} does not exist")
+
+
+def run_segment(args: argparse.Namespace) -> int:
+    from threadpoolctl import threadpool_limits
+
+    from . import io
+    from .mesh import load_mesh
+    from .segment import segment_many
+
+    ks = args.k
+    outputs = [_outputs_for_k(args, k, len(ks) > 1) for k in ks]
+    _check_output_paths(args, outputs)
+    log = (lambda msg: None) if args.quiet else (lambda msg: print(msg, file=sys.stderr))
+    start = time.perf_counter()
+    mesh = load_mesh(args.input)
+    load_seconds = time.perf_counter() - start
+    log(f"{args.input}: {mesh.n_source_faces} faces ({mesh.n_faces} triangles)")
+    params = dict(method=args.method, resolution=args.resolution, solver=args.solver,
+                  affinity=args.affinity, delta=args.delta, eta=args.eta, sparsity=args.sparsity,
+                  mu=args.mu, seed=args.seed, max_memory=args.max_memory, progress=not args.quiet)
+    with threadpool_limits(limits=args.threads):
+        results = segment_many(mesh, None, ks, **params)
+    for result, out in zip(results, outputs):
+        write_start = time.perf_counter()
+        io.write_labelled_ply(out["ply"], mesh, result.labels)
+        if out["seg"] is not None:
+            io.write_seg(out["seg"], result.labels)
+        if out["memberships"] is not None:
+            io.write_memberships(out["memberships"], result.memberships)
+        if out["split_dir"] is not None:
+            io.write_segment_meshes(out["split_dir"], mesh, result.labels, args.output.stem)
+        summary = result.summary()
+        summary["input"] = str(args.input)
+        summary["outputs"] = {key: str(path) for key, path in out.items() if path is not None}
+        summary["timings"] = {"load": round(load_seconds, 4), **summary["timings"],
+                              "write": round(time.perf_counter() - write_start, 4)}
+        if out["json"] is not None:
+            io.write_json(out["json"], summary)
+        log(f"k={result.n_segments}: {result.n_regions} regions -> {out['ply']}")
+    log(f"done in {time.perf_counter() - start:.2f} s")
+    return EXIT_OK
+
+
+def run_compare(args: argparse.Namespace) -> int:
+    from . import io
+    from .mesh import load_mesh
+    from .metrics import compare
+
+    mesh = load_mesh(args.mesh)
+    labels_a, labels_b = io.read_seg(args.seg_a), io.read_seg(args.seg_b)
+    for path, labels in ((args.seg_a, labels_a), (args.seg_b, labels_b)):
+        if len(labels) != mesh.n_source_faces:
+            raise MultinmfError(f"{path}: {len(labels)} labels for {mesh.n_source_faces} faces of {args.mesh}")
+    if mesh.n_source_faces != mesh.n_faces:
+        labels_a, labels_b = labels_a[mesh.face_origin], labels_b[mesh.face_origin]
+    scores = compare(mesh.vertices, mesh.faces, labels_a, labels_b)
+    if args.json != "-":
+        for name, value in scores.items():
+            print(f"{name:10s} {'undefined' if value is None else f'{value:.6f}'}")
+    if args.json is not None:
+        io.write_json(args.json, scores)
+    return EXIT_OK
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    runner = {"segment": run_segment, "compare": run_compare}[args.command]
+    try:
+        return runner(args)
+    except MultinmfError as err:
+        print(f"multinmf: error: {err}", file=sys.stderr)
+        return EXIT_USAGE
+    except KeyboardInterrupt:
+        print("multinmf: interrupted", file=sys.stderr)
+        return EXIT_INTERRUPTED
+
+
+if __name__ == "__main__":
+    sys.exit(main())

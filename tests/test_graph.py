@@ -1,0 +1,107 @@
+"""Dual graph, local distances, all-pairs distances and affinity on hand-built meshes."""
+
+import numpy as np
+import pytest
+import scipy.sparse as sp
+from scipy.sparse.csgraph import dijkstra
+
+from multinmf.affinity import affinity_inplace, degrees, mean_finite_distance
+from multinmf.graph import dual_graph, geodesic_distances, local_distances
+from multinmf.mesh import from_arrays
+
+from conftest import grid, tetrahedron
+
+
+def hinge(z: float):
+    """Two triangles sharing the edge (0,1); the far corner of the second is lifted by z."""
+    V = np.array([[0, 0, 0], [1, 0, 0], [0.5, -1, 0], [0.5, 1, z]], float)
+    return from_arrays(V, [[0, 1, 2], [1, 0, 3]])
+
+
+def test_two_triangles_share_one_edge():
+    graph = dual_graph(hinge(0.0))
+    assert graph.pairs.tolist() == [[0, 1]]
+    assert sorted(graph.edge_vertices[0].tolist()) == [0, 1]
+
+
+def test_concave_edges_weigh_more_than_convex_ones():
+    # Face 0 of the hinge faces -z, so a far corner lowered below the plane makes a valley.
+    concave, convex = hinge(-0.5), hinge(0.5)
+    both = from_arrays(np.vstack([concave.vertices, convex.vertices + [5, 0, 0]]),
+                       np.vstack([concave.faces, convex.faces + 4]))
+    dist = local_distances(both, dual_graph(both), delta=0.0, eta=0.15)
+    assert dist[0] / dist[1] == pytest.approx(1 / 0.15)
+
+
+def test_geodesic_term_goes_through_the_shared_edge_midpoint():
+    mesh = hinge(0.0)
+    dist = local_distances(mesh, dual_graph(mesh), delta=1.0)
+    assert dist[0] == pytest.approx(1.0)  # normalised by its own mean
+
+
+def test_non_manifold_edge_connects_every_pair():
+    V = np.array([[0, 0, 0], [1, 0, 0], [0.5, 1, 0], [0.5, -1, 0], [0.5, 0, 1]], float)
+    graph = dual_graph(from_arrays(V, [[0, 1, 2], [1, 0, 3], [0, 1, 4]]))
+    assert graph.pairs.tolist() == [[0, 1], [0, 2], [1, 2]]
+
+
+def test_duplicate_faces_give_one_pair():
+    V, F = tetrahedron()
+    graph = dual_graph(from_arrays(V, np.vstack([F, F[:1]])))
+    pairs = {tuple(p) for p in graph.pairs.tolist()}
+    assert len(pairs) == len(graph.pairs)
+    assert (0, 4) in pairs
+
+
+def test_boundary_edges_connect_nothing_and_components_are_found():
+    V1, F1 = tetrahedron()
+    V2, F2 = tetrahedron(offset=3.0)
+    mesh = from_arrays(np.vstack([V1, V2]), np.vstack([F1, F2 + 4]))
+    count, labels = dual_graph(mesh).components()
+    assert count == 2 and labels[:4].tolist() == [labels[0]] * 4
+    assert len(dual_graph(from_arrays(*grid(1, 1))).pairs) == 1
+
+
+def test_all_pairs_distances_match_scipy_in_any_block_size():
+    mesh = from_arrays(*grid(6, 5))
+    graph = dual_graph(mesh)
+    w = local_distances(mesh, graph, delta=0.5)
+    expected = dijkstra(graph.adjacency(w), directed=False)
+    for block in (8 * mesh.n_faces, 8 * mesh.n_faces * 7, 1 << 20):
+        got = geodesic_distances(graph, w, block_bytes=block)
+        assert got.dtype == np.float32
+        np.testing.assert_allclose(got, expected, rtol=1e-6)
+
+
+def _two_components_distances():
+    V1, F1 = tetrahedron()
+    V2, F2 = tetrahedron(offset=3.0)
+    mesh = from_arrays(np.vstack([V1, V2]), np.vstack([F1, F2 + 4]))
+    graph = dual_graph(mesh)
+    return geodesic_distances(graph, local_distances(mesh, graph))
+
+
+def test_reciprocal_affinity_diagonal_is_the_nearest_neighbours():
+    G = _two_components_distances()
+    expected_off = 1.0 / G[0, 1]
+    A = affinity_inplace(G.copy(), "reciprocal")
+    assert A[0, 1] == pytest.approx(expected_off)
+    off = A - np.diag(np.diag(A))
+    np.testing.assert_allclose(np.diag(A), off.max(axis=1))
+    assert np.all(A[:4, 4:] == 0) and np.allclose(A, A.T)
+
+
+def test_gaussian_affinity_uses_the_mean_distance():
+    G = _two_components_distances()
+    sigma = mean_finite_distance(G)
+    finite = np.isfinite(G) & ~np.eye(len(G), dtype=bool)
+    assert sigma == pytest.approx(G[finite].mean(), rel=1e-6)
+    A = affinity_inplace(G.copy(), "gaussian")
+    np.testing.assert_allclose(A[finite], np.exp(-G[finite] ** 2 / (2 * sigma**2)), rtol=1e-5)
+    assert np.all(np.diag(A) == 1) and np.all(A[:4, 4:] == 0)
+    np.testing.assert_allclose(degrees(A), A.sum(axis=1), rtol=1e-6)
+
+
+def test_unknown_affinity_is_refused():
+    with pytest.raises(ValueError, match="affinity must be one of"):
+        affinity_inplace(np.zeros((2, 2), np.float32), "cosine")
