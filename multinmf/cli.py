@@ -1,4 +1,4 @@
-"""Command line: ``multinmf segment`` and ``multinmf compare``.
+"""Command line: ``multinmf segment``, ``generate`` and ``compare``.
 
 Bad input ends with one line ``multinmf: error: <file>: <problem>`` on stderr and exit code 2;
 no traceback, and no output file is created.
@@ -75,6 +75,12 @@ def build_parser() -> argparse.ArgumentParser:
     seg.add_argument("--max-memory", default="4GiB", help="memory budget (default 4GiB)")
     seg.add_argument("--quiet", action="store_true", help="no progress or messages on stderr")
 
+    gen = commands.add_parser("generate", help="write a synthetic mesh with its ground-truth parts")
+    gen.add_argument("shape", choices=["starfish", "table", "hand"])
+    gen.add_argument("--faces", type=_positive_int, default=3000, help="face count (default 3000)")
+    gen.add_argument("-o", "--output", type=Path, required=True, help="mesh to write (.off)")
+    gen.add_argument("--seg", type=Path, help="write the true part of every face (.seg)")
+
     cmp_ = commands.add_parser("compare", help="benchmark metrics of two segmentations of a mesh")
     cmp_.add_argument("mesh", type=Path)
     cmp_.add_argument("seg_a", type=Path, help="evaluated segmentation (.seg)")
@@ -150,6 +156,17 @@ def run_segment(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def run_generate(args: argparse.Namespace) -> int:
+    from . import datasets, io
+
+    shape = datasets.make(args.shape, n_faces=args.faces)
+    io.write_off(args.output, shape.vertices, shape.faces)
+    if args.seg is not None:
+        io.write_seg(args.seg, shape.labels)
+    print(f"{args.output}: {args.shape} with {len(shape.faces)} faces, {shape.n_parts} parts", file=sys.stderr)
+    return EXIT_OK
+
+
 def run_compare(args: argparse.Namespace) -> int:
     from . import io
     from .mesh import load_mesh
@@ -173,7 +190,7 @@ def run_compare(args: argparse.Namespace) -> int:
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    runner = {"segment": run_segment, "compare": run_compare}[args.command]
+    runner = {"segment": run_segment, "generate": run_generate, "compare": run_compare}[args.command]
     try:
         return runner(args)
     except MultinmfError as err:

@@ -60,6 +60,8 @@ _OVERSAMPLE = 3.0
 _MIN_FACES = 300
 # Relative tolerance on the delivered face count.
 _COUNT_RTOL = 0.02
+# Stand-in SDF value far from a primitive (finite, so differences stay finite).
+_FAR = 1.0e6
 
 
 # --------------------------------------------------------------------------
@@ -210,14 +212,36 @@ class _Spec:
     blend: float  # smooth-min blend radius between body and attachments
     feature: float  # grid spacing never exceeds this (resolves thin parts)
 
-    def sdf(self, x, y, z) -> NDArray[np.float64]:
-        body = self.parts[0].sdf(x, y, z)
-        if len(self.parts) == 1:
-            return body
-        rest = self.parts[1].sdf(x, y, z)
-        for p in self.parts[2:]:
-            rest = np.minimum(rest, p.sdf(x, y, z))
-        return _smooth_min(body, rest, self.blend)
+    def sample(self, axes: Sequence[NDArray[np.float64]], h: float) -> NDArray[np.float64]:
+        """Sample the SDF on the grid ``axes[0] x axes[1] x axes[2]`` (spacing ``h``).
+
+        Each primitive is only evaluated inside its bounding box grown by a
+        margin; elsewhere it is replaced by a large constant.  That leaves
+        the sign everywhere and the values near the surface unchanged (the
+        primitive is farther than the margin there, and the blend only
+        reaches ``blend`` beyond the nearer part), and saves most of the work
+        for spread-out shapes.
+        """
+        shape = tuple(len(a) for a in axes)
+        margin = 2.0 * self.blend + 3.0 * h
+        fields = []
+        for group in (self.parts[:1], self.parts[1:]):
+            if not group:
+                continue
+            field = np.full(shape, _FAR)
+            for p in group:
+                block = []
+                for a, lo, hi in zip(axes, p.lo - margin, p.hi + margin):
+                    block.append(slice(int(np.searchsorted(a, lo)), int(np.searchsorted(a, hi, side="right"))))
+                block = tuple(block)
+                x = axes[0][block[0], None, None]
+                y = axes[1][None, block[1], None]
+                z = axes[2][None, None, block[2]]
+                np.minimum(field[block], p.sdf(x, y, z), out=field[block])
+            fields.append(field)
+        if len(fields) == 1:
+            return fields[0]
+        return _smooth_min(fields[0], fields[1], self.blend)
 
     def bounds(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         # smooth_min >= min - blend/4, so the blend bulges at most blend/4.
@@ -397,10 +421,8 @@ def _extract(spec: _Spec, h: float) -> tuple[NDArray[np.float64], NDArray[np.int
     lo, hi = spec.bounds()
     origin = lo - 2.0 * h
     n = np.ceil((hi - lo + 4.0 * h) / h).astype(int) + 1
-    x = (origin[0] + h * np.arange(n[0]))[:, None, None]
-    y = (origin[1] + h * np.arange(n[1]))[None, :, None]
-    z = (origin[2] + h * np.arange(n[2]))[None, None, :]
-    return _surface_nets(spec.sdf(x, y, z), origin, h)
+    axes = [origin[d] + h * np.arange(n[d]) for d in range(3)]
+    return _surface_nets(spec.sample(axes, h), origin, h)
 
 
 def _is_clean(vertices: NDArray[np.float64], faces: NDArray[np.int64]) -> bool:

@@ -69,8 +69,9 @@ def dual_graph(mesh: Mesh) -> DualGraph:
     face_of_edge = np.repeat(np.arange(m, dtype=np.int64), 3)
     keep = edges[:, 0] != edges[:, 1]  # an edge of a degenerate face joining a vertex to itself
     edges, face_of_edge = edges[keep], face_of_edge[keep]
-    _, edge_id, counts = np.unique(edges, axis=0, return_inverse=True, return_counts=True)
-    edge_id = edge_id.ravel()
+    n_vertices = int(F.max()) + 1
+    _, edge_id, counts = np.unique(edges[:, 0] * n_vertices + edges[:, 1], return_inverse=True,
+                                   return_counts=True)
     order = np.argsort(edge_id, kind="stable")
     sorted_faces, sorted_edges = face_of_edge[order], edges[order]
     sizes = counts[edge_id[order]]
@@ -89,7 +90,7 @@ def dual_graph(mesh: Mesh) -> DualGraph:
     shared = np.concatenate(shared)
     valid = pairs[:, 0] != pairs[:, 1]
     pairs, shared = pairs[valid], shared[valid]
-    _, first = np.unique(pairs, axis=0, return_index=True)
+    _, first = np.unique(pairs[:, 0] * m + pairs[:, 1], return_index=True)
     return DualGraph(pairs[first], shared[first], m)
 
 

@@ -116,6 +116,14 @@ def _write_ply(path, vertices, faces, colors, labels) -> None:
         handle.write(table.tobytes())
 
 
+def write_off(path: str | os.PathLike, vertices: np.ndarray, faces: np.ndarray) -> None:
+    """Write a triangle mesh as ASCII OFF (vertices (n, 3) float, faces (m, 3) int)."""
+    with atomic_open(path) as handle:
+        handle.write(f"OFF\n{len(vertices)} {len(faces)} 0\n")
+        np.savetxt(handle, vertices, fmt="%.9g")
+        np.savetxt(handle, np.column_stack([np.full(len(faces), 3), faces]), fmt="%d")
+
+
 def write_segment_meshes(directory: str | os.PathLike, mesh: Mesh, labels: np.ndarray, stem: str) -> list[Path]:
     """One PLY per segment, ``DIR/<stem>_segNN.ply``, each with only its own vertices."""
     directory = Path(directory)

@@ -70,6 +70,8 @@ __all__ = [
     "default_regularization",
     "normalize_memberships",
     "DEFAULT_RHO",
+    "SOLVERS",
+    "INITS",
     "MEMBERSHIP_EPS",
 ]
 
@@ -78,8 +80,8 @@ DEFAULT_RHO: float = 0.1
 #: Floor applied to normalised memberships (before renormalisation).
 MEMBERSHIP_EPS: float = 1e-6
 
-_SOLVERS = ("hals", "anls")
-_INITS = ("nndsvd", "random")
+SOLVERS = ("hals", "anls")
+INITS = ("nndsvd", "random")
 # HALS inner sweeps per product ("accelerated HALS"): at most this many ...
 _HALS_MAX_INNER = 10
 # ... and stop once ||dX||^2 of a sweep <= _HALS_INNER_EPS * ||dX||^2 of the first.
@@ -741,15 +743,15 @@ def sparse_nmf(
     k = _check_int(k, "k", 1)
     if k > min(n, m):
         raise ValueError(f"k must be <= min(n, m) = {min(n, m)}, got {k}")
-    if solver not in _SOLVERS:
-        raise ValueError(f"solver must be one of {_SOLVERS}, got {solver!r}")
+    if solver not in SOLVERS:
+        raise ValueError(f"solver must be one of {SOLVERS}, got {solver!r}")
     lam = None if sparsity is None else _check_nonneg_real(sparsity, "sparsity")
     mu_ = None if mu is None else _check_nonneg_real(mu, "mu")
     max_iter = _check_int(max_iter, "max_iter", 0)
     tol = _check_nonneg_real(tol, "tol")
     if isinstance(init, str):
-        if init not in _INITS:
-            raise ValueError(f"init must be one of {_INITS} or a (W0, H0) tuple, got {init!r}")
+        if init not in INITS:
+            raise ValueError(f"init must be one of {INITS} or a (W0, H0) tuple, got {init!r}")
         W0 = H0 = None
     else:
         try:

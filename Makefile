@@ -1,0 +1,39 @@
+# multinmf: make demo | make test | make segment MESH=path K=5 | make install
+PYTHON ?= python3
+VENV ?= .venv
+BIN := $(VENV)/bin
+MULTINMF_DATA ?= ../shared/data
+export MULTINMF_DATA
+OUT ?= out
+MESH ?=
+K ?= 5
+
+.PHONY: install test demo segment clean
+
+$(BIN)/multinmf: pyproject.toml
+	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install --quiet --upgrade pip
+	$(BIN)/python -m pip install --quiet -e ".[test,plot]"
+	touch $@
+
+install: $(BIN)/multinmf
+
+test: install
+	$(BIN)/python -m pytest -q
+
+demo: install
+	mkdir -p $(OUT)
+	$(BIN)/multinmf generate starfish --faces 3000 -o $(OUT)/starfish.off --seg $(OUT)/starfish_truth.seg
+	$(BIN)/multinmf segment $(OUT)/starfish.off -k 6 -o $(OUT)/starfish_segmented.ply \
+		--seg $(OUT)/starfish.seg --json $(OUT)/starfish.json
+	$(BIN)/multinmf compare $(OUT)/starfish.off $(OUT)/starfish.seg $(OUT)/starfish_truth.seg
+	@echo "demo outputs in $(OUT)/: starfish_segmented.ply (open in MeshLab), starfish.seg, starfish.json"
+
+segment: install
+	@test -n "$(MESH)" || (echo "usage: make segment MESH=path/to/mesh.off K=5" >&2; exit 2)
+	mkdir -p $(OUT)
+	$(BIN)/multinmf segment "$(MESH)" -k $(K) -o $(OUT)/$(basename $(notdir $(MESH)))_k$(K).ply \
+		--seg $(OUT)/$(basename $(notdir $(MESH)))_k$(K).seg --json $(OUT)/$(basename $(notdir $(MESH)))_k$(K).json
+
+clean:
+	rm -rf $(OUT) .pytest_cache
