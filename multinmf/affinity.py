@@ -1,4 +1,5 @@
-"""Affinity from all-pairs distances, and the degrees that make it a Markov matrix.
+"""Affinity from all-pairs distances, the degrees that make it a Markov matrix, and the
+k-independent "affinity problem" of a mesh (dual graph -> distances -> affinity) under a memory budget.
 
 The NMF never stores ``S = D^-1 A``: it keeps the symmetric ``A`` once and the degrees
 ``d = A 1``, and applies ``D^-1`` on the fly.
@@ -6,12 +7,51 @@ The NMF never stores ``S = D^-1 A``: it keeps the symmetric ``A`` once and the d
 
 from __future__ import annotations
 
+import re
+import time
+from contextlib import contextmanager
+from dataclasses import dataclass
+from typing import Iterator
+
 import numpy as np
 
-from .errors import ParameterError
+from .errors import MemoryBudgetError, ParameterError
+from .graph import DualGraph, dual_graph, full_distance_bytes, geodesic_distances, local_distances
+from .mesh import Mesh
 
 AFFINITIES = ("reciprocal", "gaussian")
+#: Automatic Gaussian width as a fraction of the mean finite distance.
+SIGMA_FRACTION = 0.5
 _BLOCK_ROWS_BYTES = 64 << 20
+DEFAULT_MAX_MEMORY = 4 << 30
+
+_UNITS = {"": 1, "b": 1, "k": 1 << 10, "kb": 1000, "kib": 1 << 10, "m": 1 << 20, "mb": 1000**2,
+          "mib": 1 << 20, "g": 1 << 30, "gb": 1000**3, "gib": 1 << 30, "t": 1 << 40, "tib": 1 << 40}
+
+
+def parse_bytes(size: int | str) -> int:
+    """Parse a memory size such as ``4GiB``, ``512MiB``, ``800KiB`` or a plain byte count."""
+    if isinstance(size, (int, np.integer)) and not isinstance(size, bool):
+        value = int(size)
+    else:
+        match = re.fullmatch(r"\s*([0-9]*\.?[0-9]+)\s*([a-zA-Z]*)\s*", str(size))
+        unit = match.group(2).lower() if match else None
+        if match is None or unit not in _UNITS:
+            raise ParameterError(f"cannot read memory size {size!r} (use e.g. 4GiB, 512MiB)")
+        value = int(float(match.group(1)) * _UNITS[unit])
+    if value <= 0:
+        raise ParameterError(f"memory size must be positive, got {size!r}")
+    return value
+
+
+def format_bytes(n: float) -> str:
+    for unit in ("B", "KiB", "MiB", "GiB"):
+        if n < 1024 or unit == "GiB":
+            return f"{n:.1f} {unit}" if unit != "B" else f"{int(n)} B"
+        n /= 1024
+    raise AssertionError  # unreachable
+
+
 
 
 def _row_blocks(m: int, n_cols: int):
@@ -47,7 +87,9 @@ def affinity_inplace(G: np.ndarray, kind: str = "reciprocal", sigma: float | Non
         ``gaussian``: ``A_ij = exp(-G_ij^2 / (2 sigma^2))``, 1 on the diagonal.
         Pairs in different components get 0 either way.
     sigma : float, optional
-        Gaussian width in distance units; default the mean finite distance.
+        Gaussian width in distance units; default ``SIGMA_FRACTION`` (0.5) times the mean finite
+        distance. Measured on the synthetic shapes: 0.5 separated parts for every seed and
+        initialisation, while 1.0 blurred limbs into the body and 0.25 cut the body apart.
 
     Returns
     -------
@@ -59,7 +101,7 @@ def affinity_inplace(G: np.ndarray, kind: str = "reciprocal", sigma: float | Non
     m = len(G)
     if kind == "gaussian":
         if sigma is None:
-            sigma = mean_finite_distance(G)
+            sigma = SIGMA_FRACTION * mean_finite_distance(G)
         if not np.isfinite(sigma) or sigma <= 0:
             raise ParameterError(f"sigma must be a positive number, got {sigma}")
         scale = np.float32(-0.5 / sigma**2)
@@ -87,3 +129,106 @@ def degrees(A: np.ndarray) -> np.ndarray:
     for rows in _row_blocks(len(A), A.shape[1]):
         d[rows] = A[rows].sum(axis=1, dtype=np.float64)
     return d
+
+
+class Timer:
+    def __init__(self) -> None:
+        self.seconds: dict[str, float] = {}
+
+    @contextmanager
+    def stage(self, name: str) -> Iterator[None]:
+        start = time.perf_counter()
+        yield
+        self.seconds[name] = self.seconds.get(name, 0.0) + time.perf_counter() - start
+
+
+@dataclass(eq=False)
+class AffinityProblem:
+    """The k-independent part of the full-resolution method, computed once per mesh.
+
+    Attributes
+    ----------
+    mesh : Mesh
+    graph : DualGraph
+    affinity : (m, m) float32 array
+        Symmetric affinity A.
+    row_scale : (m,) float64 array
+        ``1 / (A 1)``: the Markov matrix is ``S = diag(row_scale) A``.
+    timings : dict
+    """
+
+    mesh: Mesh
+    graph: DualGraph
+    affinity: np.ndarray
+    row_scale: np.ndarray
+    timings: dict[str, float]
+
+
+def check_memory(n_faces: int, max_memory: int | str = DEFAULT_MAX_MEMORY) -> None:
+    """Refuse the full-resolution method when its estimated memory exceeds the budget."""
+    budget = parse_bytes(max_memory)
+    needed = full_distance_bytes(n_faces)
+    if needed > budget:
+        raise MemoryBudgetError(
+            f"{n_faces} faces need about {format_bytes(needed)} at full resolution "
+            f"(dense {n_faces}x{n_faces} float32 affinity), over the {format_bytes(budget)} budget; "
+            f"raise --max-memory or use the multiresolution method (--resolution multires)"
+        )
+
+
+def prepare_affinity(
+    mesh: Mesh,
+    *,
+    affinity: str = "gaussian",
+    delta: float = 0.03,
+    eta: float = 0.15,
+    sigma: float | None = None,
+    max_memory: int | str = DEFAULT_MAX_MEMORY,
+    progress: bool = False,
+) -> AffinityProblem:
+    """Dual graph, distances and affinity of ``mesh`` (everything that does not depend on k).
+
+    Raises
+    ------
+    MemoryBudgetError
+        The dense (m, m) matrix would not fit in ``max_memory``.
+    """
+    _check_unit_interval("delta", delta)
+    _check_non_negative("eta", eta)
+    if affinity not in AFFINITIES:
+        raise ParameterError(f"affinity must be one of {AFFINITIES}, got {affinity!r}")
+    check_memory(mesh.n_faces, max_memory)
+    timer = Timer()
+    with timer.stage("graph"):
+        graph = dual_graph(mesh)
+        weights = local_distances(mesh, graph, delta=delta, eta=eta)
+    with timer.stage("distances"), _progress_bar(mesh.n_faces, "distances", progress) as bar:
+        G = geodesic_distances(graph, weights, progress=bar.update)
+    with timer.stage("affinity"):
+        A = affinity_inplace(G, affinity, sigma)
+        row_scale = 1.0 / degrees(A)
+    return AffinityProblem(mesh, graph, A, row_scale, timer.seconds)
+
+
+@contextmanager
+def _progress_bar(total: int, desc: str, enabled: bool):
+    from tqdm.auto import tqdm
+
+    bar = tqdm(total=total, desc=desc, unit="rows", disable=not enabled, leave=False)
+    try:
+        yield bar
+    finally:
+        bar.close()
+
+
+def _check_non_negative(name: str, value: float) -> None:
+    if not (isinstance(value, (int, float, np.floating)) and np.isfinite(value) and value >= 0):
+        raise ParameterError(f"{name} must be a non-negative number, got {value!r}")
+
+
+def _check_unit_interval(name: str, value: float) -> None:
+    _check_non_negative(name, value)
+    if value > 1:
+        raise ParameterError(f"{name} must lie in [0, 1], got {value}")
+
+

@@ -38,6 +38,13 @@ def _non_negative(text: str) -> float:
     return value
 
 
+def _positive(text: str) -> float:
+    value = _non_negative(text)
+    if value == 0:
+        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}")
+    return value
+
+
 def _positive_int(text: str) -> int:
     try:
         value = int(text)
@@ -62,14 +69,27 @@ def build_parser() -> argparse.ArgumentParser:
     seg.add_argument("--json", help="write a JSON summary ('-' for stdout)")
     seg.add_argument("--memberships", type=Path, help="write soft memberships (k x faces float32 .npy)")
     seg.add_argument("--split-dir", type=Path, help="write one mesh per segment into this directory")
-    seg.add_argument("--method", default="nmf", choices=["nmf"])
-    seg.add_argument("--resolution", default="full", choices=["full"])
+    seg.add_argument("--method", default="nmf", choices=["nmf", "spectral"],
+                     help="sparse NMF, or the spectral-clustering baseline")
+    seg.add_argument("--resolution", default="multires", choices=["multires", "full"],
+                     help="decimated proxy + refinement (default), or the dense method on every face")
     seg.add_argument("--solver", default="hals", choices=["hals", "anls"])
-    seg.add_argument("--affinity", default="reciprocal", choices=["reciprocal", "gaussian"])
+    seg.add_argument("--affinity", default="gaussian", choices=["gaussian", "reciprocal"])
+    seg.add_argument("--sigma", type=_positive, help="Gaussian width (default half the mean distance)")
     seg.add_argument("--delta", type=_non_negative, default=0.03, help="geodesic weight (default 0.03)")
     seg.add_argument("--eta", type=_non_negative, default=0.15, help="convex-edge angular weight (0.15)")
     seg.add_argument("--sparsity", type=_non_negative, help="L1 penalty λ on memberships")
     seg.add_argument("--mu", type=_non_negative, help="Frobenius penalty μ on the basis")
+    seg.add_argument("--proxy-faces", type=_positive_int, default=3000,
+                     help="faces of the decimated proxy (multires, default 3000)")
+    seg.add_argument("--no-refine", dest="refine", action="store_false",
+                     help="multires: keep the projected labels (no patch NMF, no graph cut)")
+    seg.add_argument("--patch-nmf", action="store_true",
+                     help="multires: re-estimate band memberships by patch-local NMF before the graph cut")
+    seg.add_argument("--smoothing", type=_non_negative, default=1.0,
+                     help="graph-cut boundary smoothness λ (default 1.0)")
+    seg.add_argument("--patch-faces", type=_positive_int, default=600,
+                     help="largest patch problem of the refinement (default 600)")
     seg.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     seg.add_argument("--threads", type=_positive_int, help="cap BLAS threads")
     seg.add_argument("--max-memory", default="4GiB", help="memory budget (default 4GiB)")
@@ -131,8 +151,10 @@ def run_segment(args: argparse.Namespace) -> int:
     load_seconds = time.perf_counter() - start
     log(f"{args.input}: {mesh.n_source_faces} faces ({mesh.n_faces} triangles)")
     params = dict(method=args.method, resolution=args.resolution, solver=args.solver,
-                  affinity=args.affinity, delta=args.delta, eta=args.eta, sparsity=args.sparsity,
-                  mu=args.mu, seed=args.seed, max_memory=args.max_memory, progress=not args.quiet)
+                  affinity=args.affinity, sigma=args.sigma, delta=args.delta, eta=args.eta,
+                  sparsity=args.sparsity, mu=args.mu, proxy_faces=args.proxy_faces,
+                  refine=args.refine, patch_nmf=args.patch_nmf, smoothing=args.smoothing, patch_faces=args.patch_faces,
+                  seed=args.seed, max_memory=args.max_memory, progress=not args.quiet)
     with threadpool_limits(limits=args.threads):
         results = segment_many(mesh, None, ks, **params)
     for result, out in zip(results, outputs):

@@ -8,6 +8,8 @@ numbered by decreasing area (0 = largest), so ids and colours are stable across 
 
 from __future__ import annotations
 
+import heapq
+
 import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components
@@ -58,7 +60,9 @@ def merge_small_regions(
     """Merge every region smaller than ``min_area`` into its longest-boundary neighbour.
 
     Regions are merged smallest first, so a fragment joins a real part rather than another
-    fragment; a region with no neighbour (a whole small mesh component) stays as it is.
+    fragment; a region with no neighbour (a whole small mesh component) stays as it is. The
+    merging runs on the region adjacency graph, so its cost follows the number of regions, not
+    the number of faces.
 
     Parameters
     ----------
@@ -78,25 +82,79 @@ def merge_small_regions(
         Region labels (not renumbered; see :func:`number_by_area`).
     """
     labels = np.unique(labels, return_inverse=True)[1].ravel()
+    n = int(labels.max()) + 1 if len(labels) else 0
+    region_area = np.bincount(labels, weights=areas, minlength=n)
+    neighbours = _region_boundaries(labels, graph, edge_lengths, n)
+    parent = np.arange(n)
+    heap = [(region_area[r], r) for r in np.flatnonzero(region_area < min_area)]
+    heapq.heapify(heap)
+    while heap:
+        area, region = heapq.heappop(heap)
+        if parent[region] != region or area != region_area[region] or not neighbours[region]:
+            continue
+        target = max(neighbours[region], key=neighbours[region].get)
+        _absorb(neighbours, region, target)
+        parent[region] = target
+        region_area[target] += region_area[region]
+        if region_area[target] < min_area:
+            heapq.heappush(heap, (region_area[target], target))
+    while True:  # resolve chains of merges
+        grand = parent[parent]
+        if np.array_equal(grand, parent):
+            return parent[labels]
+        parent = grand
+
+
+def _region_boundaries(labels, graph, edge_lengths, n) -> list[dict[int, float]]:
+    """Per region, the total boundary length shared with each neighbouring region."""
     i, j = graph.pairs.T
-    while True:
-        n = int(labels.max()) + 1
-        region_area = np.bincount(labels, weights=areas, minlength=n)
-        li, lj = labels[i], labels[j]
-        cut = li != lj
-        boundary = sp.coo_matrix(
-            (np.r_[edge_lengths[cut], edge_lengths[cut]], (np.r_[li[cut], lj[cut]], np.r_[lj[cut], li[cut]])),
-            shape=(n, n),
-        ).tocsr()
-        has_neighbour = np.diff(boundary.indptr) > 0
-        small = np.flatnonzero((region_area < min_area) & has_neighbour)
-        if len(small) == 0:
-            return labels
-        smallest = small[np.argmin(region_area[small])]
-        row = boundary.getrow(smallest)
-        target = row.indices[np.argmax(row.data)]
-        labels = np.where(labels == smallest, target, labels)
-        labels = np.unique(labels, return_inverse=True)[1].ravel()
+    li, lj = labels[i], labels[j]
+    cut = li != lj
+    boundary = sp.coo_matrix(
+        (np.r_[edge_lengths[cut], edge_lengths[cut]], (np.r_[li[cut], lj[cut]], np.r_[lj[cut], li[cut]])),
+        shape=(n, n),
+    ).tocsr()
+    boundary.sum_duplicates()
+    indptr, indices, data = boundary.indptr, boundary.indices.tolist(), boundary.data.tolist()
+    return [dict(zip(indices[indptr[r]:indptr[r + 1]], data[indptr[r]:indptr[r + 1]])) for r in range(n)]
+
+
+def _absorb(neighbours: list[dict[int, float]], region: int, target: int) -> None:
+    """Move ``region``'s boundaries to ``target`` in the region adjacency graph."""
+    for other, length in neighbours[region].items():
+        del neighbours[other][region]
+        if other != target:
+            neighbours[target][other] = neighbours[target].get(other, 0.0) + length
+            neighbours[other][target] = neighbours[other].get(target, 0.0) + length
+    neighbours[region] = {}
+
+
+def absorb_fragments(labels: np.ndarray, mesh: Mesh, graph: DualGraph, min_region_fraction: float) -> np.ndarray:
+    """Merge small disconnected fragments into their neighbours, keeping the label ids.
+
+    Unlike :func:`finalize_labels`, the result uses the input's label values (e.g. NMF factor
+    indices), so it can still be paired with memberships: a fragment takes the label of the
+    region it is merged into, and every surviving region keeps its own label.
+
+    Parameters
+    ----------
+    labels : (m,) int array
+    mesh, graph : Mesh, DualGraph
+    min_region_fraction : float
+        Fragments below this fraction of the surface area are absorbed.
+
+    Returns
+    -------
+    (m,) int64 array
+    """
+    labels = np.asarray(labels, dtype=np.int64)
+    regions = split_disconnected(labels, graph)
+    areas = mesh.face_areas
+    merged = merge_small_regions(regions, graph, areas, shared_edge_lengths(mesh, graph),
+                                 min_region_fraction * areas.sum())
+    label_of_region = np.empty(int(regions.max()) + 1, dtype=np.int64)
+    label_of_region[regions] = labels
+    return label_of_region[merged]
 
 
 def number_by_area(labels: np.ndarray, areas: np.ndarray) -> np.ndarray:

@@ -13,6 +13,7 @@ from functools import cached_property
 from pathlib import Path
 from typing import Any
 
+import fast_simplification
 import numpy as np
 
 from .errors import MeshError
@@ -520,3 +521,30 @@ def _read_trimesh(data: bytes, path: Path) -> tuple[np.ndarray, list]:
     faces = np.asarray(getattr(loaded, "faces", np.zeros((0, 3))), dtype=np.int64)
     vertices = np.asarray(getattr(loaded, "vertices", np.zeros((0, 3))), dtype=np.float64)
     return vertices, [(0, faces.reshape(-1, 3))] if len(faces) else []
+
+
+def decimate(vertices: np.ndarray, faces: np.ndarray, target: int) -> tuple[np.ndarray, np.ndarray]:
+    """Compact ``faces`` and decimate them to about ``target`` faces with fast-simplification.
+
+    Parameters
+    ----------
+    vertices : (n, 3) float array
+    faces : (f, 3) int array
+        Triangles indexing ``vertices`` (welded, so that the surface is connected); degenerate
+        triangles are dropped.
+    target : int
+        Face count sought; a smaller input is only compacted.
+
+    Returns
+    -------
+    V : (n', 3) float64 array
+    F : (f', 3) int64 array
+    """
+    faces = faces[(faces[:, 0] != faces[:, 1]) & (faces[:, 1] != faces[:, 2]) & (faces[:, 2] != faces[:, 0])]
+    used, compact = np.unique(faces, return_inverse=True)
+    V, F = vertices[used], compact.reshape(-1, 3)
+    if len(F) > target:
+        V_small, F_small = fast_simplification.simplify(V, F.astype(np.int32), target_count=target)
+        if len(F_small) > 0:
+            V, F = V_small, F_small
+    return np.asarray(V, dtype=np.float64), np.asarray(F, dtype=np.int64)

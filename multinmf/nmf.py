@@ -40,7 +40,7 @@ dimensionless strength of the penalties is ``rho = sqrt(mu lam m / n) / c``,
 ``c`` the mean row sum of ``S`` (1 for a Markov matrix): at the
 planted solution ``lam / ||w_r||^2 ~ mu / (H H^T)_rr ~ rho``, so an entry of
 a column of ``H`` smaller than about ``rho`` times the column's dominant entry
-is driven to zero.  :func:`default_regularization` picks ``rho = 0.1`` and the
+is driven to zero.  :func:`default_regularization` picks ``rho = 1e-3`` and the
 gauge in which the columns of ``H`` sum to ~1 and those of ``W`` to ~``c``::
 
     lam = rho * c^2 * k * n / m^2      (= rho k / n   for a square Markov S)
@@ -76,7 +76,7 @@ __all__ = [
 ]
 
 #: Dimensionless penalty strength used by :func:`default_regularization`.
-DEFAULT_RHO: float = 0.1
+DEFAULT_RHO: float = 1e-3
 #: Floor applied to normalised memberships (before renormalisation).
 MEMBERSHIP_EPS: float = 1e-6
 
@@ -680,8 +680,8 @@ def sparse_nmf(
     mu: float | None = None,
     solver: Literal["hals", "anls"] = "hals",
     init: Literal["nndsvd", "random"] | tuple[np.ndarray, np.ndarray] = "nndsvd",
-    max_iter: int = 300,
-    tol: float = 1e-5,
+    max_iter: int = 200,
+    tol: float = 1e-4,
     seed: int | None = 0,
 ) -> NMFResult:
     """Sparse NMF (SNMF/R) ``S ≈ W H`` of ``S = diag(row_scale) @ A``.

@@ -1,58 +1,123 @@
-"""The segmentation pipeline: a scikit-learn style estimator and its function twin.
+"""The segmentation pipeline: a scikit-learn style estimator and its function twins.
 
-Full resolution, stage by stage: dual graph -> local distances -> all-pairs geodesic distances
--> affinity -> Markov matrix ``S = D^-1 A`` (implicit) -> sparse NMF ``S ~ W H`` -> argmax
-labels -> region post-processing.
+``resolution="full"`` runs the paper's method on the mesh itself: dual graph -> local distances
+-> all-pairs geodesic distances -> affinity -> Markov matrix ``S = D^-1 A`` (implicit) -> sparse
+NMF ``S ~ W H`` (or the spectral baseline) -> argmax labels -> region post-processing.
+``resolution="multires"`` (the default) runs the same method on a decimated proxy and carries the
+result back to every face (see :mod:`multinmf.multires`).
 """
 
 from __future__ import annotations
 
-import inspect
-import re
-import time
-from contextlib import contextmanager
+import dataclasses
+import numbers
 from dataclasses import dataclass, field
-from typing import Any, Iterator, Sequence
+from typing import Any, Sequence
 
 import numpy as np
 
 from . import __version__
-from .affinity import AFFINITIES, affinity_inplace, degrees
-from .errors import MemoryBudgetError, ParameterError
-from .graph import DualGraph, dual_graph, full_distance_bytes, geodesic_distances, local_distances
+from .affinity import (AFFINITIES, DEFAULT_MAX_MEMORY, AffinityProblem, Timer, parse_bytes,
+                       prepare_affinity)
+from .errors import ParameterError
 from .labels import argmax_labels, finalize_labels
 from .mesh import Mesh, as_mesh
-from .nmf import SOLVERS, sparse_nmf
+from .nmf import INITS, SOLVERS, sparse_nmf
 
-METHODS = ("nmf",)
-RESOLUTIONS = ("full",)
-DEFAULT_MAX_MEMORY = 4 << 30
-
-_UNITS = {"": 1, "b": 1, "k": 1 << 10, "kb": 1000, "kib": 1 << 10, "m": 1 << 20, "mb": 1000**2,
-          "mib": 1 << 20, "g": 1 << 30, "gb": 1000**3, "gib": 1 << 30, "t": 1 << 40, "tib": 1 << 40}
+METHODS = ("nmf", "spectral")
+RESOLUTIONS = ("multires", "full")
 
 
-def parse_bytes(size: int | str) -> int:
-    """Parse a memory size such as ``4GiB``, ``512MiB``, ``800KiB`` or a plain byte count."""
-    if isinstance(size, (int, np.integer)) and not isinstance(size, bool):
-        value = int(size)
-    else:
-        match = re.fullmatch(r"\s*([0-9]*\.?[0-9]+)\s*([a-zA-Z]*)\s*", str(size))
-        unit = match.group(2).lower() if match else None
-        if match is None or unit not in _UNITS:
-            raise ParameterError(f"cannot read memory size {size!r} (use e.g. 4GiB, 512MiB)")
-        value = int(float(match.group(1)) * _UNITS[unit])
-    if value <= 0:
-        raise ParameterError(f"memory size must be positive, got {size!r}")
-    return value
+@dataclass(frozen=True)
+class Params:
+    """Every parameter of the pipeline, validated once (see :class:`NMFSegmenter`)."""
+
+    method: str = "nmf"
+    resolution: str = "multires"
+    solver: str = "hals"
+    affinity: str = "gaussian"
+    sigma: float | None = None
+    delta: float = 0.03
+    eta: float = 0.15
+    sparsity: float | None = None
+    mu: float | None = None
+    init: str = "nndsvd"
+    max_iter: int | None = None
+    tol: float | None = None
+    seed: int = 0
+    split_regions: bool = True
+    min_region_fraction: float = 0.005
+    proxy_faces: int = 3000
+    refine: bool = True
+    patch_nmf: bool = False
+    smoothing: float = 1.0
+    band_width: float = 1.5
+    patch_faces: int = 600
+    max_memory: int | str = DEFAULT_MAX_MEMORY
+    progress: bool = False
+
+    def __post_init__(self) -> None:
+        _check_choice("method", self.method, METHODS)
+        _check_choice("resolution", self.resolution, RESOLUTIONS)
+        _check_choice("solver", self.solver, SOLVERS)
+        _check_choice("affinity", self.affinity, AFFINITIES)
+        _check_choice("init", self.init, INITS)
+        for name in ("delta", "eta", "min_region_fraction", "smoothing", "band_width"):
+            _check_non_negative(name, getattr(self, name))
+        for name in ("sparsity", "mu", "tol"):
+            if getattr(self, name) is not None:
+                _check_non_negative(name, getattr(self, name))
+        if self.delta > 1:
+            raise ParameterError(f"delta must lie in [0, 1], got {self.delta}")
+        if self.sigma is not None and not (_is_real(self.sigma) and 0 < self.sigma < np.inf):
+            raise ParameterError(f"sigma must be a positive number, got {self.sigma!r}")
+        if self.max_iter is not None:
+            _check_integer("max_iter", self.max_iter, 1)
+        _check_integer("seed", self.seed, 0)
+        _check_integer("proxy_faces", self.proxy_faces, 50)
+        _check_integer("patch_faces", self.patch_faces, 50)
+        parse_bytes(self.max_memory)
+
+    def affinity_options(self) -> dict[str, Any]:
+        return dict(affinity=self.affinity, sigma=self.sigma, delta=self.delta, eta=self.eta)
+
+    def to_json(self) -> dict[str, Any]:
+        return {key: value for key, value in dataclasses.asdict(self).items() if key != "progress"}
 
 
-def format_bytes(n: float) -> str:
-    for unit in ("B", "KiB", "MiB", "GiB"):
-        if n < 1024 or unit == "GiB":
-            return f"{n:.1f} {unit}" if unit != "B" else f"{int(n)} B"
-        n /= 1024
-    raise AssertionError  # unreachable
+@dataclass(frozen=True, eq=False)
+class Factorization:
+    """Soft memberships of one rank-k factorisation of an affinity problem.
+
+    Attributes
+    ----------
+    memberships : (k, m) float32 array
+        Columns sum to 1, entries strictly positive.
+    basis : (m, k) float32 array or None
+        The NMF basis W (None for the spectral method).
+    objective : (n_iter + 1,) float64 array
+        NMF objective after initialisation and each iteration (empty for spectral).
+    n_iter : int
+    """
+
+    memberships: np.ndarray
+    basis: np.ndarray | None
+    objective: np.ndarray
+    n_iter: int
+
+
+def factorize(problem: AffinityProblem, k: int, params: Params) -> Factorization:
+    """Rank-``k`` soft memberships of ``problem`` by sparse NMF or the spectral baseline."""
+    if params.method == "spectral":
+        from .spectral import spectral_segmentation
+
+        result = spectral_segmentation(problem.affinity, k, seed=params.seed)
+        return Factorization(result.memberships, None, np.zeros(0), 0)
+    options = {name: getattr(params, name) for name in ("sparsity", "mu", "max_iter", "tol")
+               if getattr(params, name) is not None}
+    result = sparse_nmf(problem.affinity, k, row_scale=problem.row_scale, symmetric=True,
+                        solver=params.solver, init=params.init, seed=params.seed, **options)
+    return Factorization(result.memberships, result.W.astype(np.float32), result.objective, result.n_iter)
 
 
 @dataclass(frozen=True, eq=False)
@@ -65,8 +130,8 @@ class Segmentation:
         Region of every face of the input (file faces, in file order), 0 = largest region.
     memberships : (k, n_source_faces) float32 array
         Soft memberships (normalised columns of H); each column sums to 1.
-    basis : (n_triangles, k) float32 array
-        The NMF basis W.
+    basis : (n, k) float32 array or None
+        The NMF basis W of the factorised matrix (the proxy's, at ``multires``).
     objective : (n_iter + 1,) float64 array
         NMF objective after initialisation and after every iteration.
     n_iter : int
@@ -78,17 +143,20 @@ class Segmentation:
         Seconds per stage.
     params : dict
         Parameters that produced this result (with the seed), for the JSON summary.
+    info : dict
+        Facts about the run, e.g. the proxy size and the refinement band at ``multires``.
     """
 
     labels: np.ndarray
     memberships: np.ndarray
-    basis: np.ndarray
+    basis: np.ndarray | None
     objective: np.ndarray
     n_iter: int
     n_segments: int
     n_regions: int
     timings: dict[str, float]
     params: dict[str, Any] = field(default_factory=dict)
+    info: dict[str, Any] = field(default_factory=dict)
 
     def region_sizes(self) -> list[int]:
         """Number of faces in each region, by region id."""
@@ -102,164 +170,89 @@ class Segmentation:
             "n_faces": int(len(self.labels)),
             "n_regions": self.n_regions,
             "region_sizes": self.region_sizes(),
-            "objective": float(self.objective[-1]),
+            "objective": float(self.objective[-1]) if len(self.objective) else None,
             "n_iter": self.n_iter,
             "timings": {k: round(v, 4) for k, v in self.timings.items()},
             "params": self.params,
+            **self.info,
         }
 
 
-class _Timer:
-    def __init__(self) -> None:
-        self.seconds: dict[str, float] = {}
+def segment_many(mesh_or_vertices: Any, F: Any = None, n_segments: Sequence[int] = (5,),
+                 **params: Any) -> list[Segmentation]:
+    """Segment one mesh for several k, computing distances and affinity only once.
 
-    @contextmanager
-    def stage(self, name: str) -> Iterator[None]:
-        start = time.perf_counter()
-        yield
-        self.seconds[name] = self.seconds.get(name, 0.0) + time.perf_counter() - start
-
-
-@dataclass(eq=False)
-class AffinityProblem:
-    """The k-independent part of the full-resolution method, computed once per mesh.
-
-    Attributes
+    Parameters
     ----------
-    mesh : Mesh
-    graph : DualGraph
-    affinity : (m, m) float32 array
-        Symmetric affinity A.
-    row_scale : (m,) float64 array
-        ``1 / (A 1)``: the Markov matrix is ``S = diag(row_scale) A``.
-    timings : dict
+    mesh_or_vertices : Mesh, trimesh.Trimesh, path, or (n, 3) float array
+    F : (m, 3) int array, optional
+        Faces, when vertices are given as an array.
+    n_segments : sequence of int
+        The values of k.
+    **params
+        Any parameter of :class:`NMFSegmenter`.
+
+    Returns
+    -------
+    list of Segmentation
+        One per value of ``n_segments``, in order.
     """
+    options = _make_params(params)
+    mesh = as_mesh(mesh_or_vertices, F)
+    ks = [check_k(k, mesh.n_faces) for k in n_segments]
+    if options.resolution == "multires":
+        from .multires import segment_multires
 
-    mesh: Mesh
-    graph: DualGraph
-    affinity: np.ndarray
-    row_scale: np.ndarray
-    timings: dict[str, float]
-
-
-def check_memory(n_faces: int, max_memory: int | str = DEFAULT_MAX_MEMORY) -> None:
-    """Refuse the full-resolution method when its estimated memory exceeds the budget."""
-    budget = parse_bytes(max_memory)
-    needed = full_distance_bytes(n_faces)
-    if needed > budget:
-        raise MemoryBudgetError(
-            f"{n_faces} faces need about {format_bytes(needed)} at full resolution "
-            f"(dense {n_faces}x{n_faces} float32 affinity), over the {format_bytes(budget)} budget; "
-            f"raise --max-memory or use the multiresolution method (--resolution multires)"
-        )
+        return segment_multires(mesh, ks, options)
+    problem = prepare_affinity(mesh, **options.affinity_options(), max_memory=options.max_memory,
+                               progress=options.progress)
+    return [_segment_full(problem, k, options) for k in ks]
 
 
-def prepare_affinity(
-    mesh: Mesh,
-    *,
-    affinity: str = "reciprocal",
-    delta: float = 0.03,
-    eta: float = 0.15,
-    sigma: float | None = None,
-    max_memory: int | str = DEFAULT_MAX_MEMORY,
-    progress: bool = False,
-) -> AffinityProblem:
-    """Dual graph, distances and affinity of ``mesh`` (everything that does not depend on k).
-
-    Raises
-    ------
-    MemoryBudgetError
-        The dense (m, m) matrix would not fit in ``max_memory``.
-    """
-    _check_unit_interval("delta", delta)
-    _check_non_negative("eta", eta)
-    if affinity not in AFFINITIES:
-        raise ParameterError(f"affinity must be one of {AFFINITIES}, got {affinity!r}")
-    check_memory(mesh.n_faces, max_memory)
-    timer = _Timer()
-    with timer.stage("graph"):
-        graph = dual_graph(mesh)
-        weights = local_distances(mesh, graph, delta=delta, eta=eta)
-    with timer.stage("distances"), _progress_bar(mesh.n_faces, "distances", progress) as bar:
-        G = geodesic_distances(graph, weights, progress=bar.update)
-    with timer.stage("affinity"):
-        A = affinity_inplace(G, affinity, sigma)
-        row_scale = 1.0 / degrees(A)
-    return AffinityProblem(mesh, graph, A, row_scale, timer.seconds)
-
-
-@contextmanager
-def _progress_bar(total: int, desc: str, enabled: bool):
-    from tqdm.auto import tqdm
-
-    bar = tqdm(total=total, desc=desc, unit="rows", disable=not enabled, leave=False)
-    try:
-        yield bar
-    finally:
-        bar.close()
-
-
-def segment_problem(
-    problem: AffinityProblem,
-    n_segments: int,
-    *,
-    solver: str = "hals",
-    sparsity: float | None = None,
-    mu: float | None = None,
-    init: str = "nndsvd",
-    max_iter: int | None = None,
-    tol: float | None = None,
-    seed: int = 0,
-    split_regions: bool = True,
-    min_region_fraction: float = 0.005,
-) -> Segmentation:
-    """Factorise a prepared problem with rank ``n_segments`` and post-process the labels."""
-    k = _check_k(n_segments, problem.mesh.n_faces)
-    _check_non_negative("min_region_fraction", min_region_fraction)
-    timer = _Timer()
-    nmf_options = {name: value for name, value in
-                   dict(sparsity=sparsity, mu=mu, max_iter=max_iter, tol=tol).items() if value is not None}
-    with timer.stage("nmf"):
-        result = sparse_nmf(problem.affinity, k, row_scale=problem.row_scale, symmetric=True,
-                            solver=solver, init=init, seed=seed, **nmf_options)
+def _segment_full(problem: AffinityProblem, k: int, params: Params) -> Segmentation:
+    timer = Timer()
+    with timer.stage(params.method):
+        factors = factorize(problem, k, params)
     with timer.stage("labels"):
-        labels = argmax_labels(result.memberships)
-        labels = finalize_labels(labels, problem.mesh, problem.graph, split=split_regions,
-                                 min_region_fraction=min_region_fraction)
-    mesh = problem.mesh
+        labels = finalize_labels(argmax_labels(factors.memberships), problem.mesh, problem.graph,
+                                 split=params.split_regions,
+                                 min_region_fraction=params.min_region_fraction)
+    return make_segmentation(problem.mesh, labels, factors, k, {**problem.timings, **timer.seconds},
+                             params)
+
+
+def make_segmentation(mesh: Mesh, labels: np.ndarray, factors: Factorization, k: int,
+                      timings: dict[str, float], params: Params,
+                      memberships: np.ndarray | None = None, info: dict | None = None) -> Segmentation:
+    """Assemble a :class:`Segmentation` with per-source-face labels and memberships."""
+    memberships = factors.memberships if memberships is None else memberships
     return Segmentation(
         labels=mesh.to_source(labels),
-        memberships=np.ascontiguousarray(mesh.to_source(result.memberships.T).T),
-        basis=result.W.astype(np.float32),
-        objective=np.asarray(result.objective, dtype=np.float64),
-        n_iter=int(result.n_iter),
+        memberships=np.ascontiguousarray(mesh.to_source(memberships.T).T),
+        basis=factors.basis,
+        objective=np.asarray(factors.objective, dtype=np.float64),
+        n_iter=int(factors.n_iter),
         n_segments=k,
         n_regions=int(labels.max()) + 1,
-        timings={**problem.timings, **timer.seconds},
-        params={"solver": solver, "sparsity": sparsity, "mu": mu, "init": init, "seed": seed,
-                "split_regions": split_regions, "min_region_fraction": min_region_fraction},
+        timings=timings,
+        params={**params.to_json(), "k": k},
+        info=info or {},
     )
 
 
-def _check_k(k: Any, n_faces: int) -> int:
-    if isinstance(k, bool) or not isinstance(k, (int, np.integer)):
-        raise ParameterError(f"n_segments must be an integer, got {k!r}")
-    if k < 1:
-        raise ParameterError(f"n_segments must be at least 1, got {k}")
-    if k > n_faces:
-        raise ParameterError(f"n_segments={k} exceeds the number of faces ({n_faces})")
-    return int(k)
+def segment(mesh_or_vertices: Any, F: Any = None, n_segments: int = 5, **params: Any) -> Segmentation:
+    """Function twin of :class:`NMFSegmenter`: segment a mesh and return a :class:`Segmentation`.
 
-
-def _check_non_negative(name: str, value: float) -> None:
-    if not (isinstance(value, (int, float, np.floating)) and np.isfinite(value) and value >= 0):
-        raise ParameterError(f"{name} must be a non-negative number, got {value!r}")
-
-
-def _check_unit_interval(name: str, value: float) -> None:
-    _check_non_negative(name, value)
-    if value > 1:
-        raise ParameterError(f"{name} must lie in [0, 1], got {value}")
+    Parameters
+    ----------
+    mesh_or_vertices : Mesh, trimesh.Trimesh, path, or (n, 3) float array
+    F : (m, 3) int array, optional
+        Faces, when vertices are given as an array.
+    n_segments : int
+    **params
+        Any parameter of :class:`NMFSegmenter`.
+    """
+    return segment_many(mesh_or_vertices, F, [n_segments], **params)[0]
 
 
 class NMFSegmenter:
@@ -269,21 +262,26 @@ class NMFSegmenter:
     ----------
     n_segments : int, default 5
         Rank k of the factorisation (the number of parts sought).
-    method : {"nmf"}, default "nmf"
-    resolution : {"full"}, default "full"
-        Where the method runs; ``full`` builds a dense (m, m) matrix and is bounded by
-        ``max_memory``.
+    method : {"nmf", "spectral"}, default "nmf"
+        ``spectral`` is the Liu & Zhang baseline on the same affinity.
+    resolution : {"multires", "full"}, default "multires"
+        ``multires`` segments a decimated proxy and refines boundaries at full resolution;
+        ``full`` builds a dense (m, m) matrix of the whole mesh and is bounded by ``max_memory``.
     solver : {"hals", "anls"}, default "hals"
         ``hals`` is the fast hierarchical ALS; ``anls`` the paper's alternating NNLS.
-    affinity : {"reciprocal", "gaussian"}, default "reciprocal"
+    affinity : {"gaussian", "reciprocal"}, default "gaussian"
+        ``exp(-G^2 / 2 sigma^2)`` or the paper's ``1 / G``.
+    sigma : float, optional
+        Gaussian width in distance units (default half the mean distance).
     delta : float, default 0.03
         Weight of the geodesic term in the local distance (the rest is angular).
     eta : float, default 0.15
         Angular weight of convex edges (concave edges weigh 1).
     sparsity : float, optional
-        L1 penalty λ on the memberships H (default: the solver's default).
+        L1 penalty λ on the memberships H (default: scaled to the matrix, see
+        :func:`multinmf.nmf.default_regularization`).
     mu : float, optional
-        Frobenius penalty μ on the basis W (default: the solver's default).
+        Frobenius penalty μ on the basis W (default: scaled likewise).
     init : {"nndsvd", "random"}, default "nndsvd"
     max_iter, tol : optional
         NMF stopping rule (defaults: the solver's).
@@ -293,8 +291,21 @@ class NMFSegmenter:
         Split labels into connected regions.
     min_region_fraction : float, default 0.005
         Merge regions smaller than this fraction of the surface area into a neighbour.
+    proxy_faces : int, default 3000
+        Face count of the decimated proxy (``multires``).
+    refine : bool, default True
+        Refine projected boundaries near the proxy's cuts by a graph cut (``multires``).
+    patch_nmf : bool, default False
+        Also re-estimate the band's memberships by patch-local NMF before the graph cut (measured
+        to move boundaries away from the ground truth on the synthetic shapes; see the README).
+    smoothing : float, default 1.0
+        Graph-cut boundary smoothness λ (0 keeps the memberships' argmax).
+    band_width : float, default 1.5
+        Half-width of the refinement band around boundaries, in proxy edge lengths.
+    patch_faces : int, default 600
+        Largest patch problem of the refinement, in faces.
     max_memory : int or str, default "4GiB"
-        Budget for the full-resolution method.
+        Budget for the dense matrix of the full-resolution method.
     progress : bool, default False
         Show progress bars on stderr.
 
@@ -304,7 +315,7 @@ class NMFSegmenter:
         Region per input face, 0 = largest.
     memberships_ : (k, n_faces) float32 array
         Soft memberships H, columns summing to 1.
-    basis_ : (n_faces, k) float32 array
+    basis_ : (n, k) float32 array or None
         The NMF basis W.
     objective_ : (n_iter_ + 1,) float64 array
     n_iter_ : int
@@ -314,32 +325,21 @@ class NMFSegmenter:
     segmentation_ : Segmentation
     """
 
-    def __init__(
-        self,
-        n_segments: int = 5,
-        *,
-        method: str = "nmf",
-        resolution: str = "full",
-        solver: str = "hals",
-        affinity: str = "reciprocal",
-        delta: float = 0.03,
-        eta: float = 0.15,
-        sparsity: float | None = None,
-        mu: float | None = None,
-        init: str = "nndsvd",
-        max_iter: int | None = None,
-        tol: float | None = None,
-        seed: int = 0,
-        split_regions: bool = True,
-        min_region_fraction: float = 0.005,
-        max_memory: int | str = DEFAULT_MAX_MEMORY,
-        progress: bool = False,
-    ) -> None:
+    def __init__(self, n_segments: int = 5, *, method: str = "nmf", resolution: str = "multires",
+                 solver: str = "hals", affinity: str = "gaussian", sigma: float | None = None,
+                 delta: float = 0.03, eta: float = 0.15, sparsity: float | None = None,
+                 mu: float | None = None, init: str = "nndsvd", max_iter: int | None = None,
+                 tol: float | None = None, seed: int = 0, split_regions: bool = True,
+                 min_region_fraction: float = 0.005, proxy_faces: int = 3000, refine: bool = True,
+                 patch_nmf: bool = False,
+                 smoothing: float = 1.0, band_width: float = 1.5, patch_faces: int = 600,
+                 max_memory: int | str = DEFAULT_MAX_MEMORY, progress: bool = False) -> None:
         self.n_segments = n_segments
         self.method = method
         self.resolution = resolution
         self.solver = solver
         self.affinity = affinity
+        self.sigma = sigma
         self.delta = delta
         self.eta = eta
         self.sparsity = sparsity
@@ -350,13 +350,26 @@ class NMFSegmenter:
         self.seed = seed
         self.split_regions = split_regions
         self.min_region_fraction = min_region_fraction
+        self.proxy_faces = proxy_faces
+        self.refine = refine
+        self.patch_nmf = patch_nmf
+        self.smoothing = smoothing
+        self.band_width = band_width
+        self.patch_faces = patch_faces
         self.max_memory = max_memory
         self.progress = progress
 
-    def get_params(self) -> dict[str, Any]:
+    def get_params(self, deep: bool = True) -> dict[str, Any]:
         """Constructor parameters by name (as in scikit-learn)."""
-        names = inspect.signature(type(self).__init__).parameters
-        return {name: getattr(self, name) for name in names if name != "self"}
+        return {name: getattr(self, name) for name in _init_names(type(self))}
+
+    def set_params(self, **params: Any) -> "NMFSegmenter":
+        """Set constructor parameters by name (as in scikit-learn)."""
+        for name, value in params.items():
+            if name not in _init_names(type(self)):
+                raise ParameterError(f"unknown parameter {name!r}")
+            setattr(self, name, value)
+        return self
 
     def fit(self, mesh: Any, F: Any = None) -> "NMFSegmenter":
         """Segment ``mesh`` (a Mesh, trimesh.Trimesh, file path, or vertices with ``F``)."""
@@ -374,55 +387,48 @@ class NMFSegmenter:
         return self
 
     def fit_predict(self, mesh: Any, F: Any = None) -> np.ndarray:
+        """Segment ``mesh`` and return ``labels_``."""
         return self.fit(mesh, F).labels_
 
 
-_PREPARE_KEYS = ("affinity", "delta", "eta", "max_memory", "progress")
+def _init_names(cls: type) -> list[str]:
+    import inspect
+
+    return [name for name in inspect.signature(cls.__init__).parameters if name != "self"]
 
 
-def segment_many(mesh_or_vertices: Any, F: Any = None, n_segments: Sequence[int] = (5,),
-                 **params: Any) -> list[Segmentation]:
-    """Segment one mesh for several k, computing distances and affinity only once.
-
-    Parameters are those of :class:`NMFSegmenter`.
-
-    Returns
-    -------
-    list of Segmentation
-        One per value of ``n_segments``, in order.
-    """
-    method = params.pop("method", "nmf")
-    resolution = params.pop("resolution", "full")
-    if method not in METHODS:
-        raise ParameterError(f"method must be one of {METHODS}, got {method!r}")
-    if resolution not in RESOLUTIONS:
-        raise ParameterError(f"resolution must be one of {RESOLUTIONS}, got {resolution!r}")
-    if params.get("solver", "hals") not in SOLVERS:
-        raise ParameterError(f"solver must be one of {SOLVERS}, got {params['solver']!r}")
-    mesh = as_mesh(mesh_or_vertices, F)
-    ks = [_check_k(k, mesh.n_faces) for k in n_segments]
-    prepare_params = {key: params.pop(key) for key in _PREPARE_KEYS if key in params}
-    problem = prepare_affinity(mesh, **prepare_params)
-    results = []
-    for k in ks:
-        result = segment_problem(problem, k, **params)
-        shared = {"method": method, "resolution": resolution, "delta": prepare_params.get("delta", 0.03),
-                  "eta": prepare_params.get("eta", 0.15),
-                  "affinity": prepare_params.get("affinity", "reciprocal")}
-        results.append(Segmentation(**{**vars(result), "params": {**shared, **result.params}}))
-    return results
+def _make_params(params: dict[str, Any]) -> Params:
+    known = {f.name for f in dataclasses.fields(Params)}
+    unknown = sorted(set(params) - known)
+    if unknown:
+        raise ParameterError(f"unknown parameter(s): {', '.join(unknown)}")
+    return Params(**params)
 
 
-def segment(mesh_or_vertices: Any, F: Any = None, n_segments: int = 5, **params: Any) -> Segmentation:
-    """Function twin of :class:`NMFSegmenter`: segment a mesh and return a :class:`Segmentation`.
+def check_k(k: Any, n_faces: int) -> int:
+    if isinstance(k, bool) or not isinstance(k, numbers.Integral):
+        raise ParameterError(f"n_segments must be an integer, got {k!r}")
+    if k < 1:
+        raise ParameterError(f"n_segments must be at least 1, got {k}")
+    if k > n_faces:
+        raise ParameterError(f"n_segments={k} exceeds the number of faces ({n_faces})")
+    return int(k)
 
-    Parameters
-    ----------
-    mesh_or_vertices : Mesh, trimesh.Trimesh, path, or (n, 3) float array
-    F : (m, 3) int array, optional
-        Faces, when vertices are given as an array.
-    n_segments : int
-    **params
-        Any parameter of :class:`NMFSegmenter`.
-    """
-    return segment_many(mesh_or_vertices, F, [n_segments], **params)[0]
+
+def _is_real(value: Any) -> bool:
+    return isinstance(value, numbers.Real) and not isinstance(value, bool)
+
+
+def _check_non_negative(name: str, value: Any) -> None:
+    if not (_is_real(value) and np.isfinite(value) and value >= 0):
+        raise ParameterError(f"{name} must be a non-negative number, got {value!r}")
+
+
+def _check_integer(name: str, value: Any, low: int) -> None:
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < low:
+        raise ParameterError(f"{name} must be an integer >= {low}, got {value!r}")
+
+
+def _check_choice(name: str, value: Any, choices: Sequence[str]) -> None:
+    if value not in choices:
+        raise ParameterError(f"{name} must be one of {', '.join(choices)}; got {value!r}")

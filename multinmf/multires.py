@@ -1,0 +1,151 @@
+"""Multiresolution segmentation: decimated proxy -> segmentation -> projection -> refinement.
+
+The dense method needs an (m, m) matrix, so it cannot run on a scanned mesh. Here it runs on a
+proxy of about ``proxy_faces`` faces made by quadric decimation (fast-simplification), and every
+face of the full mesh takes the labels and memberships of its nearest proxy face of the same
+connected component. Boundaries are then refined at full resolution near the proxy's cuts
+(:mod:`multinmf.refine`) and the regions are cleaned as at full resolution. Everything at full
+resolution is linear in the face count.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from .affinity import Timer, prepare_affinity
+from .graph import DualGraph, dual_graph
+from .labels import absorb_fragments, argmax_labels, finalize_labels
+from .mesh import Mesh, decimate
+from .refine import refine_boundaries
+from .segment import Params, Segmentation, check_k, factorize, make_segmentation
+
+#: A kept component is never decimated below this many faces.
+MIN_COMPONENT_FACES = 24
+
+
+@dataclass(frozen=True, eq=False)
+class Proxy:
+    """A decimated stand-in of a mesh and the map from the mesh's faces to it.
+
+    Attributes
+    ----------
+    mesh : Mesh
+        The proxy (p faces).
+    nearest : (m,) int64 array
+        For every face of the full mesh, the proxy face whose centroid is nearest within the
+        same connected component (components too small to be in the proxy use the nearest
+        proxy face anywhere).
+    edge_length : float
+        Mean edge length of the proxy: the scale of the projection's error.
+    decimated : bool
+        False when the mesh was small enough to be its own proxy.
+    """
+
+    mesh: Mesh
+    nearest: np.ndarray
+    edge_length: float
+    decimated: bool
+
+
+def build_proxy(mesh: Mesh, graph: DualGraph, target_faces: int, min_region_fraction: float) -> Proxy:
+    """Decimate every connected component of ``mesh`` in proportion to its area.
+
+    Parameters
+    ----------
+    mesh : Mesh
+    graph : DualGraph
+        Dual graph of ``mesh`` (its components are the mesh's).
+    target_faces : int
+        Approximate face count of the proxy.
+    min_region_fraction : float
+        Components with less than this fraction of the area (except the largest) are left out
+        of the proxy; their faces map to the nearest proxy face, and at full resolution they
+        become regions of their own when regions are split.
+
+    Returns
+    -------
+    Proxy
+    """
+    if mesh.n_faces <= target_faces:
+        return Proxy(mesh, np.arange(mesh.n_faces), _mean_edge_length(mesh), False)
+    n_components, component = graph.components()
+    area = np.bincount(component, weights=mesh.face_areas, minlength=n_components)
+    kept = area >= min_region_fraction * area.sum()
+    kept[np.argmax(area)] = True
+    order = np.argsort(component, kind="stable")
+    starts = np.searchsorted(component[order], np.arange(n_components + 1))
+    budget = target_faces * area / area[kept].sum()
+
+    vertices, faces, nearest = [], [], np.empty(mesh.n_faces, dtype=np.int64)
+    n_vertices = n_faces = 0
+    for c in np.flatnonzero(kept):
+        members = order[starts[c]:starts[c + 1]]
+        V, F = decimate(mesh.vertices, mesh.welded_faces[members], max(MIN_COMPONENT_FACES, int(budget[c])))
+        tree = cKDTree(V[F].mean(axis=1))
+        nearest[members] = n_faces + tree.query(mesh.face_centroids[members])[1]
+        vertices.append(V)
+        faces.append(F + n_vertices)
+        n_vertices, n_faces = n_vertices + len(V), n_faces + len(F)
+    V, F = np.concatenate(vertices), np.concatenate(faces)
+    left_out = ~kept[component]
+    if left_out.any():
+        nearest[left_out] = cKDTree(V[F].mean(axis=1)).query(mesh.face_centroids[left_out])[1]
+    proxy = Mesh(V, F, np.arange(len(F)), len(F), f"{mesh.name} (proxy)")
+    return Proxy(proxy, nearest, _mean_edge_length(proxy), True)
+
+
+def _mean_edge_length(mesh: Mesh) -> float:
+    V, F = mesh.vertices, mesh.faces
+    lengths = np.linalg.norm(V[F] - V[np.roll(F, 1, axis=1)], axis=2)
+    return float(lengths.mean())
+
+
+def segment_multires(mesh: Mesh, ks: list[int], params: Params) -> list[Segmentation]:
+    """Segment ``mesh`` once per k through a shared proxy and affinity.
+
+    Parameters
+    ----------
+    mesh : Mesh
+    ks : list of int
+        Values of k; each must not exceed the proxy's face count.
+    params : Params
+
+    Returns
+    -------
+    list of Segmentation
+    """
+    timer = Timer()
+    with timer.stage("graph"):
+        graph = dual_graph(mesh)
+    with timer.stage("proxy"):
+        proxy = build_proxy(mesh, graph, params.proxy_faces, params.min_region_fraction)
+    for k in ks:
+        check_k(k, proxy.mesh.n_faces)
+    problem = prepare_affinity(proxy.mesh, **params.affinity_options(), max_memory=params.max_memory,
+                               progress=params.progress)
+    shared = {**timer.seconds, **{f"proxy_{name}": s for name, s in problem.timings.items()}}
+    info = {"proxy_faces": proxy.mesh.n_faces, "proxy_edge_length": proxy.edge_length}
+    return [_segment_k(mesh, graph, proxy, problem, k, params, shared, info) for k in ks]
+
+
+def _segment_k(mesh, graph, proxy, problem, k, params, shared_timings, info) -> Segmentation:
+    timer = Timer()
+    with timer.stage(params.method):
+        factors = factorize(problem, k, params)
+    with timer.stage("projection"):
+        proxy_labels = absorb_fragments(argmax_labels(factors.memberships), proxy.mesh, problem.graph,
+                                        params.min_region_fraction)
+        labels = proxy_labels[proxy.nearest]
+        memberships = factors.memberships[:, proxy.nearest]
+    band_faces = 0
+    if params.refine and k > 1:
+        with timer.stage("refine"):
+            labels, memberships, band_faces = refine_boundaries(mesh, graph, labels, memberships, proxy.edge_length, params)
+    with timer.stage("labels"):
+        labels = finalize_labels(labels, mesh, graph, split=params.split_regions,
+                                 min_region_fraction=params.min_region_fraction)
+    return make_segmentation(mesh, labels, factors, k, {**shared_timings, **timer.seconds}, params,
+                             memberships=memberships, info={**info, "band_faces": band_faces})
