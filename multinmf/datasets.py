@@ -477,8 +477,43 @@ def _build(spec: _Spec, n_faces: int) -> SyntheticMesh:
         verts, faces = _extract(spec, h)
     else:  # pragma: no cover - not observed for the built-in shapes
         raise RuntimeError(f"could not build a clean {spec.name!r} mesh with {n_faces} faces")
-    labels = spec.labels(v[f].mean(axis=1))
+    labels = _one_region_per_part(v, f, spec.labels(v[f].mean(axis=1)))
     return SyntheticMesh(vertices=v, faces=f, labels=labels, name=spec.name, n_parts=len(spec.parts))
+
+
+def _one_region_per_part(vertices: NDArray[np.float64], faces: NDArray[np.int64],
+                         labels: NDArray[np.int64]) -> NDArray[np.int64]:
+    """Give stray islands (a crease face nearer another part) the label around them.
+
+    Every part keeps its largest connected piece; any other piece takes the label it shares
+    the longest boundary with, so each part is one region of the surface.
+    """
+    from .graph import dual_graph
+    from .labels import shared_edge_lengths, split_disconnected
+    from .mesh import from_arrays
+
+    mesh = from_arrays(vertices, faces)
+    graph = dual_graph(mesh)
+    lengths = shared_edge_lengths(mesh, graph)
+    i, j = graph.pairs.T
+    while True:
+        regions = split_disconnected(labels, graph)
+        area = np.bincount(regions, weights=mesh.face_areas)
+        label_of = np.empty(len(area), dtype=np.int64)
+        label_of[regions] = labels
+        largest = np.zeros(len(area), dtype=bool)
+        order = np.lexsort((-area, label_of))
+        first = np.r_[True, label_of[order][1:] != label_of[order][:-1]]
+        largest[order[first]] = True
+        if largest.all():
+            return labels
+        stray = np.flatnonzero(~largest)
+        cut = regions[i] != regions[j]
+        for region in stray:
+            inner = regions == region
+            across = cut & (inner[i] ^ inner[j])
+            outside = np.where(inner[i[across]], labels[j[across]], labels[i[across]])
+            labels = np.where(inner, np.bincount(outside, weights=lengths[across]).argmax(), labels)
 
 
 # --------------------------------------------------------------------------
@@ -494,14 +529,16 @@ def _starfish_spec(n_limbs: int, seed: int | None) -> _Spec:
     for i in range(n_limbs):
         angle, length, droop, scale = i * step, 2.3, -0.25, 1.0
         if rng is not None:
-            angle += rng.uniform(-0.2, 0.2) * step
+            angle += rng.uniform(-0.1, 0.1) * step
             length *= rng.uniform(0.8, 1.15)
             droop = rng.uniform(-0.45, 0.1)
             scale = rng.uniform(0.85, 1.1)
         d = np.array([np.cos(angle), np.sin(angle), 0.0])
         a = 0.2 * d
         b = length * d + np.array([0.0, 0.0, droop])
-        limbs.append(_capsule(a, b, 0.32 * scale, 0.12 * scale))
+        # thinner limbs when there are many, so that neighbours never touch
+        thin = min(1.0, 5.0 / n_limbs)
+        limbs.append(_capsule(a, b, 0.32 * scale * thin, 0.12 * scale * thin))
     return _Spec("starfish", (body, *limbs), blend=0.1, feature=0.04)
 
 

@@ -27,7 +27,8 @@ Two solvers share the same API:
     The reference algorithm of the paper: alternating non-negative least
     squares on the augmented systems, each solved exactly by block principal
     pivoting (Kim & Park 2011, :func:`nnls_bpp`) through the normal
-    equations, warm-started from the previous passive sets.
+    equations, warm-started from the previous passive sets. The first
+    iteration is a HALS pass, so that no factor is zeroed from the start.
 
 Default regularisation
 ----------------------
@@ -681,7 +682,7 @@ def sparse_nmf(
     solver: Literal["hals", "anls"] = "hals",
     init: Literal["nndsvd", "random"] | tuple[np.ndarray, np.ndarray] = "nndsvd",
     max_iter: int = 200,
-    tol: float = 1e-4,
+    tol: float = 1e-3,
     seed: int | None = 0,
 ) -> NMFResult:
     """Sparse NMF (SNMF/R) ``S ≈ W H`` of ``S = diag(row_scale) @ A``.
@@ -706,7 +707,7 @@ def sparse_nmf(
         ``(A @ (row_scale * W)).T``, which is ~2x faster for C-ordered ``A``.
         A random sample of entries is checked.
     sparsity : float, optional
-        ``lam >= 0``. ``None``: :func:`default_regularization` (``rho = 0.1``).
+        ``lam >= 0``. ``None``: :func:`default_regularization` (``rho = 1e-3``).
     mu : float, optional
         ``mu >= 0``. ``None``: :func:`default_regularization`.
     solver : {"hals", "anls"}
@@ -795,7 +796,7 @@ def sparse_nmf(
 
     Wt = np.ascontiguousarray(W.T)  # (k, n): rows updated in place
     H = np.ascontiguousarray(H)
-    update = _hals_rows if solver == "hals" else _anls_rows
+    exact = _hals_rows if solver == "hals" else _anls_rows
     ones = np.ones((k, k))
     eye = np.eye(k)
 
@@ -804,6 +805,9 @@ def sparse_nmf(
     converged = False
     it = 0
     for it in range(1, max_iter + 1):
+        # anls starts with one HALS pass: an exact solve from a random start can zero a whole
+        # factor (w_r = 0, h_r = 0), a stationary point that alternating exact solves never leave.
+        update = _hals_rows if it == 1 else exact
         # W-step: min_W 1/2||S - WH||^2 + mu/2||W||^2   <=>  rows of W^T
         SHt_T = op.S_Ht(H).T  # (k, n)
         update(Wt, SHt_T, H @ H.T + mu_ * eye)

@@ -209,6 +209,24 @@ def segment_many(mesh_or_vertices: Any, F: Any = None, n_segments: Sequence[int]
     return [_segment_full(problem, k, options) for k in ks]
 
 
+def segment_problem(problem: AffinityProblem, n_segments: int, **params: Any) -> Segmentation:
+    """Segment a mesh whose affinity is already prepared (full resolution).
+
+    Sweeps over k, seeds or NMF options reuse the distances this way.
+
+    Parameters
+    ----------
+    problem : AffinityProblem
+        From :func:`multinmf.affinity.prepare_affinity`.
+    n_segments : int
+    **params
+        Parameters of :class:`NMFSegmenter` that act after the affinity (method, solver, sparsity,
+        mu, init, max_iter, tol, seed, split_regions, min_region_fraction).
+    """
+    options = _make_params({**params, "resolution": "full"})
+    return _segment_full(problem, check_k(n_segments, problem.mesh.n_faces), options)
+
+
 def _segment_full(problem: AffinityProblem, k: int, params: Params) -> Segmentation:
     timer = Timer()
     with timer.stage(params.method):

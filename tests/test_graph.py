@@ -5,7 +5,7 @@ import pytest
 import scipy.sparse as sp
 from scipy.sparse.csgraph import dijkstra
 
-from multinmf.affinity import affinity_inplace, degrees, mean_finite_distance
+from multinmf.affinity import SIGMA_FRACTION, affinity_inplace, degrees, mean_finite_distance
 from multinmf.graph import dual_graph, geodesic_distances, local_distances
 from multinmf.mesh import from_arrays
 
@@ -91,11 +91,11 @@ def test_reciprocal_affinity_diagonal_is_the_nearest_neighbours():
     assert np.all(A[:4, 4:] == 0) and np.allclose(A, A.T)
 
 
-def test_gaussian_affinity_uses_the_mean_distance():
+def test_gaussian_affinity_uses_half_the_mean_distance():
     G = _two_components_distances()
-    sigma = mean_finite_distance(G)
+    sigma = SIGMA_FRACTION * mean_finite_distance(G)
     finite = np.isfinite(G) & ~np.eye(len(G), dtype=bool)
-    assert sigma == pytest.approx(G[finite].mean(), rel=1e-6)
+    assert sigma == pytest.approx(0.5 * G[finite].mean(), rel=1e-6)
     A = affinity_inplace(G.copy(), "gaussian")
     np.testing.assert_allclose(A[finite], np.exp(-G[finite] ** 2 / (2 * sigma**2)), rtol=1e-5)
     assert np.all(np.diag(A) == 1) and np.all(A[:4, 4:] == 0)

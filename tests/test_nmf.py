@@ -350,6 +350,16 @@ def test_normalize_memberships(k, m, seed):
     if live.any():
         P = H[:, live] / H[:, live].sum(axis=0)
         np.testing.assert_allclose(M[:, live], P, rtol=0, atol=k * MEMBERSHIP_EPS + 1e-6)
+    # columns sum to 1 to float32 precision, also after the eps floor
+    np.testing.assert_allclose(M.sum(axis=0, dtype=np.float64), 1.0, rtol=0, atol=1e-6)
+    # a one-hot column: the other entries are floored at eps, then renormalised
+    E = np.zeros((k, 2))
+    E[0] = [2.0, 1e-12]
+    E[-1, 1] = 3.0
+    ME = normalize_memberships(E).astype(np.float64)
+    z = 1.0 + (k - 1) * MEMBERSHIP_EPS
+    np.testing.assert_allclose(ME[:, 0], np.r_[1.0, np.full(k - 1, MEMBERSHIP_EPS)] / z, rtol=1e-6)
+    np.testing.assert_allclose(ME.sum(axis=0), 1.0, rtol=0, atol=1e-6)
     # input is not modified
     H2 = H.copy()
     normalize_memberships(H2)

@@ -1,0 +1,115 @@
+"""The command line, run in-process (``main``) and once as ``python -m multinmf``."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from multinmf.cli import main
+from multinmf.io import read_seg
+from multinmf.mesh import load_mesh
+
+from conftest import shared_file
+
+
+@pytest.fixture(scope="module")
+def starfish(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("starfish")
+    mesh, truth = folder / "starfish.off", folder / "truth.seg"
+    assert main(["generate", "starfish", "--faces", "2000", "-o", str(mesh), "--seg", str(truth)]) == 0
+    return mesh, truth
+
+
+def test_segment_writes_every_output(starfish, tmp_path, capsys):
+    mesh, truth = starfish
+    out = tmp_path / "out.ply"
+    args = ["segment", str(mesh), "-k", "6", "-o", str(out), "--seg", str(tmp_path / "out.seg"),
+            "--json", str(tmp_path / "out.json"), "--memberships", str(tmp_path / "h.npy"),
+            "--split-dir", str(tmp_path / "parts"), "--quiet"]
+    assert main(args) == 0
+    assert capsys.readouterr().err == ""
+    labels = read_seg(tmp_path / "out.seg")
+    assert len(labels) == 2000 and labels.min() == 0
+    summary = json.loads((tmp_path / "out.json").read_text())
+    assert summary["k"] == 6 and summary["params"]["seed"] == 0 and summary["version"]
+    assert sum(summary["region_sizes"]) == 2000 and {"load", "nmf", "write"} <= set(summary["timings"])
+    memberships = np.load(tmp_path / "h.npy")
+    assert memberships.shape == (6, 2000) and memberships.dtype == np.float32
+    assert len(list((tmp_path / "parts").iterdir())) == summary["n_regions"]
+    assert load_mesh(out).n_faces == 2000
+    assert main(["compare", str(mesh), str(tmp_path / "out.seg"), str(truth), "--json", "-"]) == 0
+    assert json.loads(capsys.readouterr().out)["ri"] <= 0.05
+
+
+def test_k_list_writes_one_output_set_per_k(starfish, tmp_path):
+    mesh, _ = starfish
+    assert main(["segment", str(mesh), "-k", "3,5", "-o", str(tmp_path / "o.ply"),
+                 "--seg", str(tmp_path / "o.seg"), "--quiet"]) == 0
+    for k in (3, 5):
+        assert (tmp_path / f"o_k{k}.ply").exists() and len(read_seg(tmp_path / f"o_k{k}.seg")) == 2000
+
+
+def test_json_to_stdout(starfish, tmp_path, capsys):
+    mesh, _ = starfish
+    assert main(["segment", str(mesh), "-k", "2", "-o", str(tmp_path / "o.ply"), "--json", "-", "--quiet"]) == 0
+    assert json.loads(capsys.readouterr().out)["k"] == 2
+
+
+def test_memory_budget_refusal_exits_cleanly(starfish, tmp_path, capsys):
+    mesh, _ = starfish
+    out = tmp_path / "o.ply"
+    code = main(["segment", str(mesh), "-k", "4", "-o", str(out), "--resolution", "full", "--max-memory", "1MiB"])
+    err = capsys.readouterr().err
+    assert code == 2 and "2000 faces need about" in err and "Traceback" not in err
+    assert not out.exists()
+
+
+def test_module_entry_point_reports_errors_without_traceback(tmp_path):
+    missing = tmp_path / "missing.off"
+    run = subprocess.run([sys.executable, "-m", "multinmf", "segment", str(missing), "-k", "3", "-o",
+                          str(tmp_path / "o.ply")], capture_output=True, text=True)
+    assert run.returncode == 2
+    assert str(missing) in run.stderr and "Traceback" not in run.stderr
+    assert not (tmp_path / "o.ply").exists()
+
+
+def test_mixed_triangles_and_quads_get_one_label_per_file_face(tmp_path):
+    # a 6 x 4 strip: quads on the left half, pairs of triangles on the right
+    xs, ys = np.meshgrid(np.arange(7.0), np.arange(5.0), indexing="ij")
+    V = np.stack([xs.ravel(), ys.ravel(), 0.1 * np.sin(xs.ravel())], axis=1)
+    idx = np.arange(len(V)).reshape(7, 5)
+    faces = []
+    for i in range(6):
+        for j in range(4):
+            a, b, c, d = idx[i, j], idx[i + 1, j], idx[i + 1, j + 1], idx[i, j + 1]
+            faces += [[a, b, c, d]] if i < 3 else [[a, b, c], [a, c, d]]
+    text = ["OFF", f"{len(V)} {len(faces)} 0"] + [" ".join(map(str, v)) for v in V]
+    text += [f"{len(f)} " + " ".join(map(str, f)) for f in faces]
+    path = tmp_path / "mixed.off"
+    path.write_text("\n".join(text) + "\n")
+    assert main(["segment", str(path), "-k", "2", "-o", str(tmp_path / "m.ply"), "--seg",
+                 str(tmp_path / "m.seg"), "--quiet"]) == 0
+    labels = read_seg(tmp_path / "m.seg")
+    assert len(labels) == len(faces) == 12 + 24
+
+
+@pytest.mark.parametrize("model, faces", [("341", None), ("243", None), ("43", None)])
+def test_benchmark_models_segment_with_aligned_labels(model, faces, tmp_path):
+    path = shared_file(f"psb/off/{model}.off")
+    n_faces = load_mesh(path).n_source_faces
+    out = tmp_path / "out"
+    assert main(["segment", str(path), "-k", "5", "-o", f"{out}.ply", "--seg", f"{out}.seg",
+                 "--json", f"{out}.json", "--quiet"]) == 0
+    assert len((tmp_path / "out.seg").read_text().split()) == n_faces
+    assert json.loads((tmp_path / "out.json").read_text())["n_faces"] == n_faces
+
+
+def test_teapot_with_four_components_segments(tmp_path):
+    path = shared_file("meshes/teapot.obj")
+    assert main(["segment", str(path), "-k", "4", "-o", str(tmp_path / "t.ply"), "--seg",
+                 str(tmp_path / "t.seg"), "--quiet"]) == 0
+    assert len(read_seg(tmp_path / "t.seg")) == load_mesh(path).n_source_faces

@@ -1,0 +1,137 @@
+"""End-to-end behaviour of the pipeline on synthetic shapes with known parts."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import trimesh
+
+from multinmf import datasets
+from multinmf.errors import MemoryBudgetError, ParameterError
+from multinmf.metrics import compare
+from multinmf.affinity import prepare_affinity
+from multinmf.mesh import as_mesh
+from multinmf.segment import NMFSegmenter, segment, segment_many, segment_problem
+
+SHAPES = ("starfish", "table", "hand")
+
+
+@pytest.fixture(scope="module", params=SHAPES)
+def shape(request):
+    return datasets.make(request.param, 3000)
+
+
+def rand_error(shape, labels) -> float:
+    return compare(shape.vertices, shape.faces, labels, shape.labels)["ri"]
+
+
+@pytest.fixture(scope="module")
+def problem(shape):
+    return prepare_affinity(as_mesh(shape.vertices, shape.faces))
+
+
+@pytest.mark.parametrize("init", ["nndsvd", "random"])
+def test_full_resolution_recovers_the_parts_for_five_seeds(shape, problem, init):
+    errors = [rand_error(shape, segment_problem(problem, shape.n_parts, seed=seed, init=init).labels)
+              for seed in range(5)]
+    assert max(errors) <= 0.05, errors
+
+
+def test_default_pipeline_recovers_the_parts(shape):
+    result = segment(shape.vertices, shape.faces, shape.n_parts)
+    assert rand_error(shape, result.labels) <= 0.05
+    assert result.n_regions == shape.n_parts
+
+
+def test_solvers_reach_the_same_objective_and_labels(shape, problem):
+    hals, anls = (segment_problem(problem, shape.n_parts, solver=s, tol=1e-5, max_iter=400)
+                  for s in ("hals", "anls"))
+    assert abs(hals.objective[-1] - anls.objective[-1]) <= 0.01 * anls.objective[-1]
+    agreement = 1 - compare(shape.vertices, shape.faces, hals.labels, anls.labels)["ri"]
+    assert agreement >= 0.95
+    for result in (hals, anls):
+        assert np.all(np.diff(result.objective) <= 1e-9 * result.objective[:-1])
+
+
+@pytest.fixture(scope="module")
+def large_hand():
+    return datasets.make("hand", 20000)
+
+
+@pytest.mark.parametrize("method", ["nmf", "spectral"])
+def test_multires_segments_a_mesh_larger_than_its_proxy(large_hand, method):
+    result = segment(large_hand.vertices, large_hand.faces, large_hand.n_parts, method=method)
+    assert result.info["proxy_faces"] <= 3100 and result.info["band_faces"] > 0
+    assert result.labels.shape == (len(large_hand.faces),)
+    assert result.memberships.shape == (large_hand.n_parts, len(large_hand.faces))
+    assert rand_error(large_hand, result.labels) <= 0.05
+
+
+def test_refinement_does_not_worsen_projected_boundaries(large_hand):
+    refined, projected = (segment(large_hand.vertices, large_hand.faces, large_hand.n_parts,
+                                  refine=flag) for flag in (True, False))
+    assert rand_error(large_hand, refined.labels) <= rand_error(large_hand, projected.labels) + 1e-3
+
+
+def test_several_components_all_get_labels():
+    a, b = datasets.make("table", 1500), datasets.make("starfish", 1500)
+    V = np.vstack([a.vertices, b.vertices + [10.0, 0, 0]])
+    F = np.vstack([a.faces, b.faces + len(a.vertices)])
+    for resolution, proxy in (("full", 3000), ("multires", 1000)):
+        result = segment(V, F, 4, resolution=resolution, proxy_faces=proxy)
+        first, second = result.labels[: len(a.faces)], result.labels[len(a.faces):]
+        assert not set(first) & set(second), "a region spans two components"
+        assert len(result.labels) == len(F)
+
+
+def test_estimator_matches_function_and_accepts_trimesh():
+    shape = datasets.make("table", 1500)
+    estimator = NMFSegmenter(n_segments=5, seed=3).fit(trimesh.Trimesh(shape.vertices, shape.faces, process=False))
+    direct = segment(shape.vertices, shape.faces, 5, seed=3)
+    np.testing.assert_array_equal(estimator.labels_, direct.labels)
+    assert estimator.memberships_.shape == (5, 1500)
+    np.testing.assert_allclose(estimator.memberships_.sum(axis=0), 1, atol=1e-5)
+    assert estimator.memberships_.min() > 0
+    assert estimator.n_iter_ == len(estimator.objective_) - 1
+    assert {"nmf", "labels"} <= set(estimator.timings_)
+    assert estimator.get_params()["seed"] == 3
+    assert estimator.set_params(seed=4).seed == 4
+
+
+def test_k_list_reuses_the_distances_and_matches_single_runs():
+    shape = datasets.make("table", 1500)
+    many = segment_many(shape.vertices, shape.faces, [3, 5], resolution="full")
+    for k, result in zip([3, 5], many):
+        single = segment(shape.vertices, shape.faces, k, resolution="full")
+        np.testing.assert_array_equal(result.labels, single.labels)
+        assert result.n_segments == k
+
+
+def test_regions_are_numbered_by_decreasing_area():
+    shape = datasets.make("table", 1500)
+    result = segment(shape.vertices, shape.faces, 5)
+    areas = np.bincount(result.labels, weights=trimesh.Trimesh(shape.vertices, shape.faces).area_faces)
+    assert np.all(np.diff(areas) <= 0)
+
+
+def test_memory_budget_refuses_full_resolution_with_a_clear_message():
+    shape = datasets.make("table", 1500)
+    with pytest.raises(MemoryBudgetError, match=r"1500 faces need about .* over the 1.0 MiB budget.*multires"):
+        segment(shape.vertices, shape.faces, 5, resolution="full", max_memory="1MiB")
+
+
+@pytest.mark.parametrize("params, message", [
+    (dict(n_segments=0), "at least 1"),
+    (dict(n_segments=2.5), "must be an integer"),
+    (dict(n_segments=10**6), "exceeds the number of faces"),
+    (dict(method="kmeans"), "method must be one of"),
+    (dict(delta=-1.0), "delta must be a non-negative"),
+    (dict(sparsity=float("nan")), "sparsity must be a non-negative"),
+    (dict(proxy_faces=10), "proxy_faces must be an integer >= 50"),
+    (dict(colour="red"), "unknown parameter"),
+])
+def test_bad_parameters_are_refused(params, message):
+    shape = datasets.make("table", 1000)
+    params = {"n_segments": 3, **params}
+    with pytest.raises(ParameterError, match=message):
+        segment(shape.vertices, shape.faces, **params)
