@@ -1,4 +1,4 @@
-# multinmf: make demo | make test | make segment MESH=path K=5 | make install
+# multinmf: make demo | make test | make segment MESH=path K=5 | make install | make timing | make bench | make experiments
 PYTHON ?= python3
 VENV ?= .venv
 BIN := $(VENV)/bin
@@ -8,7 +8,7 @@ OUT ?= out
 MESH ?=
 K ?= 5
 
-.PHONY: install test demo segment clean
+.PHONY: install test demo segment timing bench experiments clean
 
 $(BIN)/multinmf: pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -34,6 +34,16 @@ segment: install
 	mkdir -p $(OUT)
 	$(BIN)/multinmf segment "$(MESH)" -k $(K) -o $(OUT)/$(basename $(notdir $(MESH)))_k$(K).ply \
 		--seg $(OUT)/$(basename $(notdir $(MESH)))_k$(K).seg --json $(OUT)/$(basename $(notdir $(MESH)))_k$(K).json
+
+timing: install
+	$(BIN)/python experiments/timing_table.py
+
+bench: install
+	$(BIN)/python experiments/bench_scaling.py
+
+experiments: install
+	$(BIN)/python experiments/multires_agreement.py
+	$(BIN)/python experiments/refinement.py
 
 clean:
 	rm -rf $(OUT) .pytest_cache

@@ -1,4 +1,4 @@
-"""Command line: ``multinmf segment``, ``generate`` and ``compare``.
+"""Command line: ``multinmf segment``, ``generate``, ``compare`` and ``evaluate``.
 
 Bad input ends with one line ``multinmf: error: <file>: <problem>`` on stderr and exit code 2;
 no traceback, and no output file is created.
@@ -14,6 +14,7 @@ from typing import Sequence
 
 from . import __version__
 from .errors import MultinmfError, ParameterError
+from .evaluate import add_evaluate_parser, run_evaluate
 
 EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_INTERRUPTED = 0, 1, 2, 130
 
@@ -106,6 +107,8 @@ def build_parser() -> argparse.ArgumentParser:
     cmp_.add_argument("seg_a", type=Path, help="evaluated segmentation (.seg)")
     cmp_.add_argument("seg_b", type=Path, help="reference segmentation (.seg)")
     cmp_.add_argument("--json", help="also write the metrics as JSON ('-' for stdout only)")
+
+    add_evaluate_parser(commands)
     return parser
 
 
@@ -212,7 +215,8 @@ def run_compare(args: argparse.Namespace) -> int:
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    runner = {"segment": run_segment, "generate": run_generate, "compare": run_compare}[args.command]
+    runner = {"segment": run_segment, "generate": run_generate, "compare": run_compare,
+              "evaluate": run_evaluate}[args.command]
     try:
         return runner(args)
     except MultinmfError as err:

@@ -1,0 +1,239 @@
+"""The Princeton Segmentation Benchmark protocol.
+
+For a model, a segmentation is compared with every human segmentation of that model and the
+scores are averaged; the dataset score is the unweighted mean over models and a category score the
+mean over its models. A method that takes k is run once per distinct segment count among the
+model's human segmentations, and each human segmentation is compared with the run of its own
+count (the runs of one model share their distances and affinity). The "Human" row scores every
+human segmentation against the other humans of the same model (leave-one-out).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import hashlib
+import json
+import os
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable, Sequence
+
+import numpy as np
+
+from .errors import MultinmfError, ParameterError
+from .io import atomic_open, read_seg
+from .mesh import Mesh, load_mesh
+from .metrics import compare
+
+#: Metrics reported, in table order (benchmark names).
+METRICS = ("cd", "hd", "rm", "rf", "ri", "gce", "lce")
+HEADERS = {"cd": "CD", "hd": "HD", "rm": "Rm", "rf": "Rf", "ri": "RI", "gce": "GCE", "lce": "LCE"}
+
+
+@dataclass(frozen=True)
+class Model:
+    """One benchmark model: its mesh file and its human segmentations."""
+
+    id: str
+    category: str
+    mesh_path: Path
+    seg_paths: tuple[Path, ...]
+
+
+def discover(psb: Path, models: Sequence[str] | None = None) -> list[Model]:
+    """Models of a benchmark folder (``models.tsv``, ``off/N.off``, ``seg/N/N_j.seg``).
+
+    Parameters
+    ----------
+    psb : Path
+        The benchmark folder.
+    models : sequence of str, optional
+        Model ids to keep (default all, in ``models.tsv`` order).
+    """
+    table = psb / "models.tsv"
+    if not table.is_file():
+        raise MultinmfError(f"{table}: benchmark model list not found (expected models.tsv in --psb)")
+    with open(table, newline="") as handle:
+        rows = [row for row in csv.reader(handle, delimiter="\t") if row and not row[0].startswith("#")]
+    if rows and not rows[0][0].isdigit():
+        rows = rows[1:]
+    found = [Model(row[0], row[1] if len(row) > 1 else "", psb / "off" / f"{row[0]}.off",
+                   tuple(sorted((psb / "seg" / row[0]).glob(f"{row[0]}_*.seg"), key=_seg_number)))
+             for row in rows]
+    if models is not None:
+        known = {model.id: model for model in found}
+        missing = [m for m in models if m not in known]
+        if missing:
+            raise ParameterError(f"{table}: unknown model id(s) {', '.join(missing)}")
+        found = [known[m] for m in models]
+    return found
+
+
+def _seg_number(path: Path) -> int:
+    return int(path.stem.rsplit("_", 1)[1]) if path.stem.rsplit("_", 1)[1].isdigit() else 0
+
+
+def mean_scores(scores: list[dict[str, float | None]]) -> dict[str, float | None]:
+    """Mean of each metric over ``scores``, ignoring undefined (None) values."""
+    out = {}
+    for key in METRICS:
+        values = [s[key] for s in scores if s.get(key) is not None]
+        out[key] = float(np.mean(values)) if values else None
+    return out
+
+
+def human_scores(model: Model, mesh: Mesh) -> dict[str, float | None]:
+    """Leave-one-out score of the model's human segmentations against each other."""
+    humans = [_source_labels(mesh, read_seg(path), path) for path in model.seg_paths]
+    pairs = [compare(mesh.vertices, mesh.faces, a, b)
+             for i, a in enumerate(humans) for j, b in enumerate(humans) if i != j]
+    return mean_scores(pairs)
+
+
+def _source_labels(mesh: Mesh, labels: np.ndarray, path: Path) -> np.ndarray:
+    if len(labels) != mesh.n_source_faces:
+        raise MultinmfError(f"{path}: {len(labels)} labels for {mesh.n_source_faces} faces")
+    return labels[mesh.face_origin]
+
+
+SegmentFn = Callable[[Mesh, list[int]], dict[int, np.ndarray]]
+
+
+def evaluate_model(model: Model, run: SegmentFn) -> dict[str, Any]:
+    """Run a method on a model with the benchmark's k protocol and score it.
+
+    Parameters
+    ----------
+    model : Model
+    run : callable
+        ``run(mesh, ks) -> {k: labels}``, labels per file face. For ``-k auto`` it ignores
+        ``ks`` and returns one entry, which is scored against every human segmentation.
+
+    Returns
+    -------
+    dict
+        ``id``, ``category``, ``faces``, ``k`` (the values run), the metrics, ``seconds``.
+    """
+    mesh = load_mesh(model.mesh_path)
+    humans = [read_seg(path) for path in model.seg_paths]
+    if not humans:
+        raise MultinmfError(f"{model.mesh_path}: no human segmentations found")
+    counts = [len(np.unique(h)) for h in humans]
+    start = time.perf_counter()
+    results = run(mesh, sorted(set(counts)))
+    seconds = time.perf_counter() - start
+    scores = []
+    for human, path, count in zip(humans, model.seg_paths, counts):
+        labels = results[count] if count in results else next(iter(results.values()))
+        scores.append(compare(mesh.vertices, mesh.faces, _source_labels(mesh, labels, path),
+                              _source_labels(mesh, human, path)))
+    return {"id": model.id, "category": model.category, "faces": mesh.n_source_faces,
+            "k": ",".join(str(k) for k in results), **mean_scores(scores), "seconds": seconds}
+
+
+def segmenter(k_mode: str, **params: Any) -> SegmentFn:
+    """The ``run`` function of :func:`evaluate_model` for the pipeline with ``params``."""
+    from .segment import segment, segment_many
+
+    def run(mesh: Mesh, ks: list[int]) -> dict[int, np.ndarray]:
+        if k_mode == "auto":
+            result = segment(mesh, None, "auto", **params)
+            return {result.n_segments: result.labels}
+        return {k: r.labels for k, r in zip(ks, segment_many(mesh, None, ks, **params))}
+
+    return run
+
+
+def human_table(models: list[Model], cache_dir: Path) -> dict[str, dict[str, float | None]]:
+    """Human scores per model, cached by the content of the model's files."""
+    cache_dir.mkdir(parents=True, exist_ok=True)
+    out = {}
+    for model in models:
+        digest = hashlib.sha256()
+        for path in (model.mesh_path, *model.seg_paths):
+            digest.update(path.read_bytes())
+        cache = cache_dir / f"human_{model.id}_{digest.hexdigest()[:16]}.json"
+        if cache.is_file():
+            out[model.id] = json.loads(cache.read_text())
+            continue
+        out[model.id] = human_scores(model, load_mesh(model.mesh_path))
+        with atomic_open(cache) as handle:
+            json.dump(out[model.id], handle)
+    return out
+
+
+def summarise(rows: list[dict[str, Any]], human: dict[str, dict[str, float | None]], title: str) -> str:
+    """Markdown summary: overall and per-category means of the method and of the humans."""
+    done = [r for r in rows if "error" not in r]
+    lines = [f"# {title}", "", f"{len(done)} of {len(rows)} models segmented.", "",
+             "| category | models | " + " | ".join(HEADERS[m] for m in METRICS) + " | human RI | seconds |",
+             "|---|---:|" + "---:|" * (len(METRICS) + 2)]
+    groups = [("**all**", done)] + [(c, [r for r in done if r["category"] == c])
+                                    for c in sorted({r["category"] for r in done})]
+    for name, group in groups:
+        if not group:
+            continue
+        means = mean_scores(group)
+        human_ri = mean_scores([human[r["id"]] for r in group])["ri"]
+        cells = " | ".join(_fmt(means[m]) for m in METRICS)
+        seconds = sum(r["seconds"] for r in group)
+        lines.append(f"| {name} | {len(group)} | {cells} | {_fmt(human_ri)} | {seconds:.1f} |")
+    human_all = mean_scores([human[r["id"]] for r in done]) if done else {m: None for m in METRICS}
+    lines.append("| Human (leave-one-out) | " + f"{len(done)} | " + " | ".join(_fmt(human_all[m]) for m in METRICS) + " | | |")
+    failed = [r for r in rows if "error" in r]
+    if failed:
+        lines += ["", "Failed models:", ""] + [f"- {r['id']}: {r['error']}" for r in failed]
+    return "\n".join(lines) + "\n"
+
+
+def _fmt(value: float | None) -> str:
+    return "–" if value is None else f"{value:.3f}"
+
+
+def write_per_model(path: Path, rows: list[dict[str, Any]]) -> None:
+    columns = ["id", "category", "faces", "k", *METRICS, "seconds", "error"]
+    with atomic_open(path) as handle:
+        handle.write("\t".join(columns) + "\n")
+        for row in rows:
+            cells = [row.get(c) for c in columns]
+            handle.write("\t".join("" if c is None else (f"{c:.6f}" if isinstance(c, float) else str(c))
+                                   for c in cells) + "\n")
+
+
+def add_evaluate_parser(commands: argparse._SubParsersAction) -> None:
+    ev = commands.add_parser("evaluate", help="score a method on the Princeton benchmark")
+    ev.add_argument("--psb", type=Path, required=True, help="benchmark folder (models.tsv, off/, seg/)")
+    ev.add_argument("--models", help="comma-separated model ids (default all)")
+    ev.add_argument("--method", default="nmf", choices=["nmf", "spectral"])
+    ev.add_argument("--resolution", default="multires", choices=["multires", "full"])
+    ev.add_argument("-k", default="protocol", choices=["protocol", "auto"],
+                    help="protocol: one run per human segment count (default); auto: the method picks k")
+    ev.add_argument("--seed", type=int, default=0)
+    ev.add_argument("--out", type=Path, default=Path("out/evaluate"), help="results folder")
+    ev.add_argument("--quiet", action="store_true")
+
+
+def run_evaluate(args: argparse.Namespace) -> int:
+    from tqdm.auto import tqdm
+
+    models = discover(args.psb, None if args.models is None else args.models.split(","))
+    args.out.mkdir(parents=True, exist_ok=True)
+    run = segmenter(args.k, method=args.method, resolution=args.resolution, seed=args.seed)
+    rows = []
+    for model in tqdm(models, desc="models", unit="model", disable=args.quiet, file=sys.stderr):
+        try:
+            rows.append(evaluate_model(model, run))
+        except (MultinmfError, ValueError) as err:
+            rows.append({"id": model.id, "category": model.category, "error": str(err).replace("\t", " ")})
+    cache = Path(os.environ.get("MULTINMF_CACHE", Path.home() / ".cache" / "multinmf"))
+    human = human_table(models, cache)
+    title = f"{args.method}, {args.resolution}, k = {args.k}, seed {args.seed}"
+    summary = summarise(rows, human, title)
+    write_per_model(args.out / "per_model.tsv", rows)
+    with atomic_open(args.out / "summary.md") as handle:
+        handle.write(summary)
+    print(summary)
+    return 0 if all("error" not in r for r in rows) else 1

@@ -1,0 +1,78 @@
+"""The benchmark protocol on a tiny benchmark folder built from synthetic shapes."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from multinmf import datasets
+from multinmf.cli import main
+from multinmf.evaluate import discover, evaluate_model, human_scores, segmenter
+from multinmf.io import write_off, write_seg
+from multinmf.mesh import load_mesh
+
+
+@pytest.fixture(scope="module")
+def psb(tmp_path_factory):
+    root = tmp_path_factory.mktemp("psb")
+    (root / "off").mkdir()
+    rows = ["id\tcategory"]
+    for model_id, name in (("1", "table"), ("2", "starfish")):
+        shape = datasets.make(name, 1200)
+        write_off(root / "off" / f"{model_id}.off", shape.vertices, shape.faces)
+        seg = root / "seg" / model_id
+        seg.mkdir(parents=True)
+        write_seg(seg / f"{model_id}_0.seg", shape.labels)
+        merged = np.where(shape.labels == shape.labels.max(), 0, shape.labels)  # one part fewer
+        write_seg(seg / f"{model_id}_1.seg", merged)
+        rows.append(f"{model_id}\t{name.title()}")
+    (root / "models.tsv").write_text("\n".join(rows) + "\n")
+    return root
+
+
+def test_discover_reads_models_and_segmentations(psb):
+    models = discover(psb)
+    assert [m.id for m in models] == ["1", "2"] and models[0].category == "Table"
+    assert [p.name for p in models[0].seg_paths] == ["1_0.seg", "1_1.seg"]
+
+
+def test_protocol_runs_once_per_distinct_segment_count(psb):
+    model = discover(psb, ["1"])[0]
+    calls = []
+
+    def run(mesh, ks):
+        calls.append(ks)
+        truth = np.loadtxt(model.seg_paths[0], dtype=int)
+        merged = np.loadtxt(model.seg_paths[1], dtype=int)
+        return {5: truth, 4: merged}
+
+    row = evaluate_model(model, run)
+    assert calls == [[4, 5]]
+    assert row["ri"] == 0 and row["cd"] == 0  # each human compared with the run of its own count
+
+
+def test_human_row_is_leave_one_out(psb):
+    model = discover(psb, ["1"])[0]
+    scores = human_scores(model, load_mesh(model.mesh_path))
+    assert 0 < scores["ri"] < 0.5 and scores["gce"] == pytest.approx(0, abs=1e-12)
+
+
+def test_pipeline_scores_the_synthetic_parts_well(psb):
+    row = evaluate_model(discover(psb, ["1"])[0], segmenter("protocol"))
+    assert row["k"] == "4,5" and row["ri"] < 0.05
+
+
+def test_evaluate_command_writes_tables(psb, tmp_path, monkeypatch, capsys):
+    monkeypatch.setenv("MULTINMF_CACHE", str(tmp_path / "cache"))
+    assert main(["evaluate", "--psb", str(psb), "--out", str(tmp_path / "ev"), "--quiet"]) == 0
+    table = (tmp_path / "ev" / "per_model.tsv").read_text().splitlines()
+    assert table[0].startswith("id\tcategory\tfaces\tk\tcd") and len(table) == 3
+    summary = (tmp_path / "ev" / "summary.md").read_text()
+    assert "Human (leave-one-out)" in summary and "| Table | 1 |" in summary
+    assert "Human (leave-one-out)" in capsys.readouterr().out
+    assert len(list((tmp_path / "cache").glob("human_*.json"))) == 2
+
+
+def test_unknown_model_is_refused(psb, tmp_path, capsys):
+    assert main(["evaluate", "--psb", str(psb), "--models", "7", "--out", str(tmp_path)]) == 2
+    assert "unknown model id(s) 7" in capsys.readouterr().err
