@@ -19,11 +19,13 @@ from .evaluate import add_evaluate_parser, run_evaluate
 EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_INTERRUPTED = 0, 1, 2, 130
 
 
-def _k_list(text: str) -> list[int]:
+def _k_list(text: str) -> list[int | str]:
+    if text == "auto":
+        return ["auto"]
     try:
         values = [int(part) for part in text.split(",")]
     except ValueError:
-        raise argparse.ArgumentTypeError(f"-k takes integers such as 5 or 4,6,8, got {text!r}") from None
+        raise argparse.ArgumentTypeError(f"-k takes integers such as 5 or 4,6,8, or auto; got {text!r}") from None
     if any(v < 1 for v in values):
         raise argparse.ArgumentTypeError(f"-k values must be at least 1, got {text!r}")
     return values
@@ -94,6 +96,10 @@ def build_parser() -> argparse.ArgumentParser:
     seg.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     seg.add_argument("--threads", type=_positive_int, help="cap BLAS threads")
     seg.add_argument("--max-memory", default="4GiB", help="memory budget (default 4GiB)")
+    seg.add_argument("--max-faces", type=_positive_int,
+                     help="refuse meshes with more faces, checked from the file header before the mesh "
+                          "is read (default: --max-memory / 800 bytes, the peak memory per face measured "
+                          "for load, decimation, dual graph and k-d tree; about 5.4 million faces at 4GiB)")
     seg.add_argument("--quiet", action="store_true", help="no progress or messages on stderr")
 
     gen = commands.add_parser("generate", help="write a synthetic mesh with its ground-truth parts")
@@ -142,43 +148,74 @@ def run_segment(args: argparse.Namespace) -> int:
     from threadpoolctl import threadpool_limits
 
     from . import io
-    from .mesh import load_mesh
-    from .segment import segment_many
+    from .affinity import check_memory, parse_bytes
+    from .mesh import declared_face_count, default_max_faces, load_mesh
+    from .segment import Params, segment_many
 
     ks = args.k
     outputs = [_outputs_for_k(args, k, len(ks) > 1) for k in ks]
+    io.check_output_paths([path for out in outputs for key, path in out.items()
+                           if path not in (None, "-") and key != "split_dir"], args.input)
     _check_output_paths(args, outputs)
+    for out in outputs:
+        if out["split_dir"] is not None:
+            io.check_output_directory(out["split_dir"])
     log = (lambda msg: None) if args.quiet else (lambda msg: print(msg, file=sys.stderr))
-    start = time.perf_counter()
-    mesh = load_mesh(args.input)
-    load_seconds = time.perf_counter() - start
-    log(f"{args.input}: {mesh.n_source_faces} faces ({mesh.n_faces} triangles)")
     params = dict(method=args.method, resolution=args.resolution, solver=args.solver,
                   affinity=args.affinity, sigma=args.sigma, delta=args.delta, eta=args.eta,
                   sparsity=args.sparsity, mu=args.mu, proxy_faces=args.proxy_faces,
                   refine=args.refine, patch_nmf=args.patch_nmf, smoothing=args.smoothing, patch_faces=args.patch_faces,
                   seed=args.seed, max_memory=args.max_memory, progress=not args.quiet)
-    with threadpool_limits(limits=args.threads):
-        results = segment_many(mesh, None, ks, **params)
-    for result, out in zip(results, outputs):
-        write_start = time.perf_counter()
-        io.write_labelled_ply(out["ply"], mesh, result.labels)
-        if out["seg"] is not None:
-            io.write_seg(out["seg"], result.labels)
-        if out["memberships"] is not None:
-            io.write_memberships(out["memberships"], result.memberships)
-        if out["split_dir"] is not None:
-            io.write_segment_meshes(out["split_dir"], mesh, result.labels, args.output.stem)
-        summary = result.summary()
-        summary["input"] = str(args.input)
-        summary["outputs"] = {key: str(path) for key, path in out.items() if path is not None}
-        summary["timings"] = {"load": round(load_seconds, 4), **summary["timings"],
-                              "write": round(time.perf_counter() - write_start, 4)}
-        if out["json"] is not None:
-            io.write_json(out["json"], summary)
-        log(f"k={result.n_segments}: {result.n_regions} regions -> {out['ply']}")
+    try:
+        Params(**params)  # refuse bad parameters before reading the mesh
+        max_faces = args.max_faces or default_max_faces(parse_bytes(args.max_memory))
+        if args.resolution == "full":  # the dense matrix is the binding limit: refuse from the header
+            declared = declared_face_count(args.input)
+            if declared is not None:
+                check_memory(declared, args.max_memory)
+        start = time.perf_counter()
+        mesh = load_mesh(args.input, max_faces=max_faces)
+        load_seconds = time.perf_counter() - start
+        log(f"{args.input}: {mesh.n_source_faces} faces ({mesh.n_faces} triangles)")
+        with threadpool_limits(limits=args.threads):
+            results = segment_many(mesh, None, ks, **params)
+    except MultinmfError as err:  # every message names the input file
+        if str(args.input) in str(err):
+            raise
+        raise type(err)(f"{args.input}: {err}") from None
+    run_info = {"input": str(args.input), "input_sha256": _sha256(args.input),
+                "threads": args.threads, "max_faces": max_faces}
+    with io.staged_outputs():  # every output file appears, or none does
+        for result, out in zip(results, outputs):
+            write_start = time.perf_counter()
+            io.write_labelled_ply(out["ply"], mesh, result.labels)
+            if out["seg"] is not None:
+                io.write_seg(out["seg"], result.labels)
+            if out["memberships"] is not None:
+                io.write_memberships(out["memberships"], result.memberships)
+            if out["split_dir"] is not None:
+                io.write_segment_meshes(out["split_dir"], mesh, result.labels, args.output.stem)
+            summary = result.summary()
+            summary.update(run_info)
+            summary["outputs"] = {key: str(path) for key, path in out.items() if path is not None}
+            summary["timings"] = {"load": round(load_seconds, 4), **summary["timings"],
+                                  "write": round(time.perf_counter() - write_start, 4)}
+            if out["json"] is not None:
+                io.write_json(out["json"], summary)
+            log(f"k={result.n_segments}: {result.n_regions} regions -> {out['ply']}")
     log(f"done in {time.perf_counter() - start:.2f} s")
     return EXIT_OK
+
+
+def _sha256(path: Path) -> str:
+    """Hex SHA-256 of a file, recorded in the JSON summary so a result can be matched to its input."""
+    import hashlib
+
+    digest = hashlib.sha256()
+    with open(path, "rb") as handle:
+        while block := handle.read(1 << 20):
+            digest.update(block)
+    return digest.hexdigest()
 
 
 def run_generate(args: argparse.Namespace) -> int:
@@ -214,7 +251,11 @@ def run_compare(args: argparse.Namespace) -> int:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    """Run the command line; returns the exit code (0 ok, 1 failure, 2 bad input, 130 Ctrl-C)."""
+    try:
+        args = build_parser().parse_args(argv)
+    except SystemExit as exit_:  # argparse has printed its usage message
+        return exit_.code if isinstance(exit_.code, int) else (EXIT_OK if exit_.code is None else EXIT_USAGE)
     runner = {"segment": run_segment, "generate": run_generate, "compare": run_compare,
               "evaluate": run_evaluate}[args.command]
     try:
@@ -225,6 +266,18 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("multinmf: interrupted", file=sys.stderr)
         return EXIT_INTERRUPTED
+    except MemoryError:
+        print("multinmf: error: out of memory; lower --max-memory, --max-faces or --proxy-faces",
+              file=sys.stderr)
+        return EXIT_FAILED
+    except Exception as err:  # a bug: one line, the traceback only on request
+        import os
+
+        if os.environ.get("MULTINMF_DEBUG"):
+            raise
+        print(f"multinmf: internal error: {type(err).__name__}: {err} "
+              f"(please report it; set MULTINMF_DEBUG=1 to see the traceback)", file=sys.stderr)
+        return EXIT_FAILED
 
 
 if __name__ == "__main__":

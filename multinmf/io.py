@@ -11,6 +11,7 @@ import os
 import sys
 import tempfile
 from contextlib import contextmanager
+from contextvars import ContextVar
 from pathlib import Path
 from typing import IO, Any, Iterator
 
@@ -43,13 +44,53 @@ def _hsv_to_rgb(h: np.ndarray, s: float, v: float) -> np.ndarray:
     return np.round(255 * rgb).astype(np.uint8)
 
 
+#: Renames deferred by :func:`staged_outputs`: (temporary file, target) pairs.
+_STAGED: ContextVar[list[tuple[str, Path]] | None] = ContextVar("multinmf_staged_outputs", default=None)
+
+
+@contextmanager
+def staged_outputs() -> Iterator[None]:
+    """Defer every :func:`atomic_open` rename in the block to its end: all outputs or none.
+
+    Each output is written completely to a temporary file beside its target; only when the block
+    finishes without error are they renamed onto their targets. An error or Ctrl-C inside the
+    block removes the temporary files and leaves every target as it was.
+    """
+    pending: list[tuple[str, Path]] = []
+    token = _STAGED.set(pending)
+    try:
+        yield
+    except BaseException:
+        for tmp, _ in pending:
+            Path(tmp).unlink(missing_ok=True)
+        raise
+    finally:
+        _STAGED.reset(token)
+    for i, (tmp, path) in enumerate(pending):
+        try:
+            os.replace(tmp, path)
+        except OSError as err:
+            for rest, _ in pending[i:]:
+                Path(rest).unlink(missing_ok=True)
+            raise MultinmfError(f"{path}: cannot write file ({err.strerror or err})") from None
+
+
 @contextmanager
 def atomic_open(path: str | os.PathLike, mode: str = "w") -> Iterator[IO[Any]]:
-    """Open a temporary file beside ``path``; rename it onto ``path`` only on success."""
+    """Open a temporary file beside ``path``; rename it onto ``path`` only on success.
+
+    Raises
+    ------
+    MultinmfError
+        The directory is missing or not writable, ``path`` is a directory, or writing fails
+        (e.g. the disk is full); the temporary file is removed and ``path`` is left untouched.
+    """
     path = Path(path)
-    directory = path.parent if str(path.parent) else Path(".")
+    directory = _directory_of(path)
     if not directory.is_dir():
         raise MultinmfError(f"{path}: output directory {directory} does not exist")
+    if path.is_dir():
+        raise MultinmfError(f"{path}: is a directory, cannot write a file there")
     try:
         fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=directory)
     except OSError as err:
@@ -57,11 +98,88 @@ def atomic_open(path: str | os.PathLike, mode: str = "w") -> Iterator[IO[Any]]:
     try:
         with os.fdopen(fd, mode) as handle:
             yield handle
+            handle.flush()
+            os.fsync(handle.fileno())
         os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
+        staged = _STAGED.get()
+        if staged is None:
+            os.replace(tmp, path)
+        else:
+            for i, (earlier, target) in enumerate(staged):
+                if target == path:  # written twice in one block: the last version wins
+                    Path(earlier).unlink(missing_ok=True)
+                    del staged[i]
+                    break
+            staged.append((tmp, path))
+    except OSError as err:
+        Path(tmp).unlink(missing_ok=True)
+        raise MultinmfError(f"{path}: cannot write file ({err.strerror or err})") from None
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
+
+
+def _directory_of(path: Path) -> Path:
+    return path.parent if str(path.parent) else Path(".")
+
+
+def check_output_paths(paths: list[str | os.PathLike], source: str | os.PathLike | None = None) -> None:
+    """Refuse, before any work, output paths that could not be written.
+
+    Each path must be in an existing, writable directory (checked by creating and removing a
+    temporary file there), must not be a directory, must not be the input ``source``, and no
+    two outputs may be the same file.
+
+    Raises
+    ------
+    MultinmfError
+        Naming the path and the problem.
+    """
+    source_path = None if source is None else Path(source).resolve()
+    seen: dict[Path, Path] = {}
+    probed: set[Path] = set()
+    for raw in paths:
+        path = Path(raw)
+        resolved = path.resolve()
+        if source_path is not None and (resolved == source_path or _same_file(path, source_path)):
+            raise MultinmfError(f"{path}: output would overwrite the input mesh")
+        if resolved in seen:
+            raise MultinmfError(f"{path}: given as two outputs (also {seen[resolved]})")
+        seen[resolved] = path
+        directory = _directory_of(path)
+        if not directory.exists():
+            raise MultinmfError(f"{path}: output directory {directory} does not exist")
+        if not directory.is_dir():
+            raise MultinmfError(f"{path}: {directory} is not a directory")
+        if path.is_dir():
+            raise MultinmfError(f"{path}: is a directory, cannot write a file there")
+        if directory.resolve() not in probed:
+            try:
+                fd, tmp = tempfile.mkstemp(prefix=".multinmf-probe.", suffix=".tmp", dir=directory)
+                os.close(fd)
+                os.unlink(tmp)
+            except OSError as err:
+                raise MultinmfError(f"{path}: cannot write to {directory} ({err.strerror or err})") from None
+            probed.add(directory.resolve())
+
+
+def check_output_directory(directory: str | os.PathLike) -> None:
+    """Refuse an output directory (``--split-dir``) that exists as a file or cannot be made."""
+    directory = Path(directory)
+    if directory.exists() and not directory.is_dir():
+        raise MultinmfError(f"{directory}: exists and is not a directory")
+    parent = directory
+    while not parent.exists():
+        parent = parent.parent
+    if not parent.is_dir() or not os.access(parent, os.W_OK | os.X_OK):
+        raise MultinmfError(f"{directory}: cannot create or write into it ({parent} is not writable)")
+
+
+def _same_file(a: Path, b: Path) -> bool:
+    try:
+        return a.exists() and b.exists() and os.path.samefile(a, b)
+    except OSError:
+        return False
 
 
 def write_seg(path: str | os.PathLike, labels: np.ndarray) -> None:
@@ -77,9 +195,14 @@ def read_seg(path: str | os.PathLike) -> np.ndarray:
     except OSError as err:
         raise MultinmfError(f"{path}: cannot read segmentation ({err.strerror or err})") from None
     try:
-        return np.array(text.split(), dtype=np.float64).astype(np.int64)
+        values = np.array(text.split(), dtype=np.float64)
     except ValueError:
         raise MultinmfError(f"{path}: not a segmentation file (one integer label per line)") from None
+    bad = ~np.isfinite(values) | (values != np.round(values)) | (np.abs(values) > 2**53)
+    if bad.any():
+        raise MultinmfError(f"{path}: label {int(np.argmax(bad))} is not an integer "
+                            f"({text.split()[int(np.argmax(bad))]!r})")
+    return values.astype(np.int64)
 
 
 def write_labelled_ply(path: str | os.PathLike, mesh: Mesh, labels: np.ndarray) -> None:
@@ -144,12 +267,25 @@ def write_segment_meshes(directory: str | os.PathLike, mesh: Mesh, labels: np.nd
 
 def write_json(path: str | os.PathLike, data: dict[str, Any]) -> None:
     """Write ``data`` as indented JSON; ``-`` writes to stdout."""
-    text = json.dumps(data, indent=2, default=_json_default) + "\n"
+    text = json.dumps(_finite(data), indent=2, default=_json_default, allow_nan=False) + "\n"
     if str(path) == "-":
         sys.stdout.write(text)
         return
     with atomic_open(path) as handle:
         handle.write(text)
+
+
+def _finite(value: Any) -> Any:
+    """``value`` with NaN and infinite floats replaced by None (strict JSON has neither)."""
+    if isinstance(value, (float, np.floating)):
+        return float(value) if np.isfinite(value) else None
+    if isinstance(value, dict):
+        return {key: _finite(item) for key, item in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_finite(item) for item in value]
+    if isinstance(value, np.ndarray) and value.dtype.kind == "f":
+        return _finite(value.tolist())
+    return value
 
 
 def _json_default(value: Any) -> Any:

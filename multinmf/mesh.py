@@ -7,11 +7,14 @@ written back one per face of the file, in the file's order.
 
 from __future__ import annotations
 
+import numbers
 import os
+import re
+import warnings
 from dataclasses import dataclass
 from functools import cached_property
 from pathlib import Path
-from typing import Any
+from typing import IO, Any
 
 import fast_simplification
 import numpy as np
@@ -25,6 +28,11 @@ TRIMESH_EXTENSIONS = (".stl", ".glb", ".gltf")
 MESH_EXTENSIONS = NATIVE_EXTENSIONS + TRIMESH_EXTENSIONS
 
 _MAX_HEADER_BYTES = 1 << 16
+
+#: Peak memory per face of segmenting a large mesh at the default (multiresolution) settings,
+#: measured for loading, decimation, the dual graph and the k-d tree; the default face limit
+#: (``--max-faces``) is the memory budget divided by this, about 5.4 million faces for 4 GiB.
+BYTES_PER_FACE = 800
 
 
 @dataclass(frozen=True, eq=False)
@@ -166,15 +174,24 @@ def from_arrays(vertices: Any, faces: Any, name: str = "<array>") -> Mesh:
     return mesh
 
 
-def _check_vertices_and_indices(V: np.ndarray, F: np.ndarray, name: str) -> None:
+def _check_vertices_and_indices(V: np.ndarray, F: np.ndarray, name: str,
+                                face_origin: np.ndarray | None = None) -> None:
     bad = ~np.isfinite(V).all(axis=1)
     if bad.any():
-        raise MeshError(f"{name}: {int(bad.sum())} vertices have NaN or infinite coordinates")
+        many = "vertices have" if bad.sum() > 1 else "vertex has"
+        raise MeshError(f"{name}: {int(bad.sum())} {many} NaN or infinite coordinates "
+                        f"(the first is vertex {int(np.argmax(bad))})")
     if F.min() < 0 or F.max() >= len(V):
+        first = int(np.argmax(((F < 0) | (F >= len(V))).any(axis=1)))
+        face = first if face_origin is None else int(face_origin[first])
         raise MeshError(
-            f"{name}: face indices out of range (indices {F.min()}..{F.max()}, "
+            f"{name}: face indices out of range (face {face} uses vertex {_bad_index(F[first], len(V))}, "
             f"but the mesh has {len(V)} vertices)"
         )
+
+
+def _bad_index(face: np.ndarray, n_vertices: int) -> int:
+    return int(face[(face < 0) | (face >= n_vertices)][0])
 
 
 def as_mesh(mesh_or_vertices: Any, faces: Any = None) -> Mesh:
@@ -195,16 +212,25 @@ def as_mesh(mesh_or_vertices: Any, faces: Any = None) -> Mesh:
     return from_arrays(mesh_or_vertices, faces)
 
 
-def load_mesh(path: str | os.PathLike) -> Mesh:
+def default_max_faces(max_memory_bytes: int) -> int:
+    """Largest face count loaded under a memory budget: ``max_memory_bytes // BYTES_PER_FACE``."""
+    return max(1, int(max_memory_bytes) // BYTES_PER_FACE)
+
+
+def load_mesh(path: str | os.PathLike, max_faces: int | None = None) -> Mesh:
     """Read a mesh file, keeping the file's face order.
 
     OFF, PLY (ASCII and binary) and OBJ are read by multinmf's own readers; polygons are
     fan-triangulated and mapped back through ``face_origin``. STL, GLB and glTF go through
-    trimesh (their faces are triangles already).
+    trimesh (their faces are triangles already). Nothing in the file is unpickled or evaluated.
 
     Parameters
     ----------
     path : str or path-like
+    max_faces : int, optional
+        Refuse files with more faces (or, after triangulation, triangles) than this. For OFF,
+        PLY, OBJ and binary STL the face count of the header is checked before the file is read
+        into memory.
 
     Raises
     ------
@@ -214,15 +240,29 @@ def load_mesh(path: str | os.PathLike) -> Mesh:
     path = Path(path)
     name = str(path)
     if not path.exists():
+        if path.is_symlink():
+            raise MeshError(f"{name}: broken symbolic link")
         raise MeshError(f"{name}: no such file")
     if path.is_dir():
         raise MeshError(f"{name}: is a directory, not a mesh file")
+    if not path.is_file():
+        raise MeshError(f"{name}: not a regular file")
     suffix = path.suffix.lower()
     if suffix not in MESH_EXTENSIONS:
         known = ", ".join(MESH_EXTENSIONS)
         raise MeshError(f"{name}: unknown mesh format {suffix or '(no extension)'!r} (known: {known})")
+    if max_faces is not None and (isinstance(max_faces, bool) or not isinstance(max_faces, numbers.Integral)
+                                  or max_faces < 1):
+        raise MeshError(f"{name}: max_faces must be a positive integer, got {max_faces!r}")
     try:
-        data = path.read_bytes()
+        with path.open("rb") as handle:
+            size = os.fstat(handle.fileno()).st_size
+            head = handle.read(_MAX_HEADER_BYTES)
+            if size <= len(head) and not head.strip():
+                raise MeshError(f"{name}: the file is empty")
+            _check_declared_counts(head, handle, suffix, size, name, max_faces)
+            handle.seek(0)
+            data = handle.read()
     except OSError as err:
         raise MeshError(f"{name}: cannot read file ({err.strerror or err})") from None
     if not data.strip():
@@ -232,12 +272,129 @@ def load_mesh(path: str | os.PathLike) -> Mesh:
         vertices, polygons = reader(data, path)
     except MeshError:
         raise
-    except (ValueError, IndexError, TypeError, UnicodeDecodeError, OverflowError) as err:
+    except (ValueError, LookupError, TypeError, UnicodeDecodeError, OverflowError) as err:
         raise MeshError(f"{name}: corrupt {suffix[1:].upper()} file ({err})") from None
-    return _from_polygons(vertices, polygons, name)
+    del data
+    if max_faces is not None:
+        _check_face_limit(sum(len(block) for _, block in polygons), max_faces, name)
+    mesh = _from_polygons(vertices, polygons, name)
+    if max_faces is not None and mesh.n_faces > max_faces:
+        raise MeshError(
+            f"{name}: {mesh.n_source_faces} faces make {mesh.n_faces} triangles, more than the limit "
+            f"of {max_faces} (--max-faces; raise it or --max-memory)"
+        )
+    return mesh
 
 
-def _from_polygons(vertices: np.ndarray, polygons: list[np.ndarray], name: str) -> Mesh:
+def declared_face_count(path: str | os.PathLike) -> int | None:
+    """Face count declared by the header of a mesh file, without reading the rest.
+
+    Returns None when the format has no header count (GLB, glTF, ASCII STL), the header cannot
+    be read, or the file is not there (:func:`load_mesh` then says what is wrong). For OBJ the
+    face lines are counted by streaming through the file.
+    """
+    path = Path(path)
+    suffix = path.suffix.lower()
+    try:
+        with path.open("rb") as handle:
+            size = os.fstat(handle.fileno()).st_size
+            declared = _declared_counts(handle.read(_MAX_HEADER_BYTES), handle, suffix, size, str(path))
+    except (OSError, MeshError, ValueError, LookupError, TypeError, OverflowError):
+        return None
+    return None if declared is None else int(declared[1])
+
+
+def _check_face_limit(n_faces: int, max_faces: int, name: str) -> None:
+    if n_faces > max_faces:
+        raise MeshError(
+            f"{name}: {n_faces} faces exceed the limit of {max_faces} faces "
+            f"(--max-faces; raise it or --max-memory)"
+        )
+
+
+def _check_declared_counts(head: bytes, handle: IO[bytes], suffix: str, size: int, name: str,
+                           max_faces: int | None) -> None:
+    """Refuse, from the header alone, a file too short for its counts or above ``max_faces``."""
+    if suffix == ".obj" and max_faces is None:
+        return  # OBJ has no header: counting its faces only serves the face limit
+    try:
+        declared = _declared_counts(head, handle, suffix, size, name)
+    except MeshError:
+        raise
+    except (ValueError, LookupError, TypeError, UnicodeDecodeError, OverflowError):
+        return  # the reader reports what is wrong with this header
+    if declared is None:
+        return
+    n_vertices, n_faces, min_bytes = declared
+    if min_bytes > size:
+        vertices = "" if n_vertices is None else f"{n_vertices} vertices and "
+        raise MeshError(
+            f"{name}: truncated file or wrong header: the header declares {vertices}{n_faces} faces, "
+            f"which need at least {min_bytes} bytes, but the file has {size}"
+        )
+    if max_faces is not None:
+        _check_face_limit(n_faces, max_faces, name)
+
+
+def _declared_counts(head: bytes, handle: IO[bytes], suffix: str, size: int,
+                     name: str) -> tuple[int | None, int, int] | None:
+    """``(vertices, faces, minimum file size)`` declared by the start of a file, when known."""
+    if suffix == ".off":
+        parsed = _off_header(head.decode("ascii", errors="replace"))
+        if parsed is None:
+            return None
+        _, n_vertices, n_faces, _ = parsed
+        # "0 0 0\n" per vertex and "3 0 0 0\n" per face at the least
+        return n_vertices, n_faces, 6 * n_vertices + 8 * n_faces - 1
+    if suffix == ".ply":
+        fmt, elements, body_start = _parse_ply_header(head, name)
+        by_name = {e.name: e for e in elements}
+        n_vertices = by_name["vertex"].count if "vertex" in by_name else 0
+        n_faces = by_name["face"].count if "face" in by_name else 0
+        body = sum(_min_record_bytes(e, fmt) * e.count for e in elements)
+        return n_vertices, n_faces, body_start + body - (fmt == "ascii" and body > 0)
+    if suffix == ".obj":
+        return _count_obj_lines(handle, (b"v", b"f")) + (0,)
+    if suffix == ".stl" and len(head) >= 84:
+        n_faces = int(np.frombuffer(head, "<u4", 1, 80)[0])
+        binary = size == 84 + 50 * n_faces or not head.lstrip().startswith(b"solid")
+        return (None, n_faces, 84 + 50 * n_faces) if binary else None
+    return None
+
+
+def _min_record_bytes(element: _PlyElement, fmt: str) -> int:
+    """Fewest bytes one record of ``element`` can take."""
+    total = 0
+    for prop, value_type, count_type in element.properties:
+        is_face_list = element.name == "face" and prop in ("vertex_indices", "vertex_index")
+        if fmt == "ascii":
+            total += 8 if is_face_list else 2  # "3 0 0 0 " or "0 "
+        elif count_type is None:
+            total += np.dtype(value_type).itemsize
+        else:
+            total += np.dtype(count_type).itemsize + (3 * np.dtype(value_type).itemsize if is_face_list else 0)
+    return total
+
+
+def _count_obj_lines(handle: IO[bytes], keywords: tuple[bytes, ...]) -> tuple[int, ...]:
+    """Count the lines starting with each one-letter keyword (``v``, ``f``), streaming the file.
+
+    A pattern such as ``\\nf `` is 3 bytes long; carrying the last 2 bytes of a chunk into the
+    next counts every occurrence exactly once.
+    """
+    handle.seek(0)
+    patterns = [[b"\n" + keyword + b" ", b"\n" + keyword + b"\t"] for keyword in keywords]
+    counts = [0] * len(keywords)
+    tail = b"\n"
+    while chunk := handle.read(1 << 24):
+        text = tail + chunk
+        for i, pair in enumerate(patterns):
+            counts[i] += sum(text.count(pattern) for pattern in pair)
+        tail = text[-2:]
+    return tuple(counts)
+
+
+def _from_polygons(vertices: np.ndarray, polygons: list[tuple[int, np.ndarray]], name: str) -> Mesh:
     """Fan-triangulate ``polygons``: ``(first face index, (b, c) int block)`` pairs in file order."""
     n_source = sum(len(block) for _, block in polygons)
     if n_source == 0:
@@ -246,25 +403,27 @@ def _from_polygons(vertices: np.ndarray, polygons: list[np.ndarray], name: str) 
     for first_face, block in polygons:
         c = block.shape[1]
         if c < 3:
-            raise MeshError(f"{name}: a face has fewer than 3 vertices")
+            raise MeshError(f"{name}: face {first_face} has {c} vertices (a face needs at least 3)")
         ids = first_face + np.arange(len(block), dtype=np.int64)
         for corner in range(1, c - 1):
             triangles.append(block[:, [0, corner, corner + 1]])
             origin.append(ids)
     F = np.concatenate(triangles).astype(np.int64)
     face_origin = np.concatenate(origin)
-    order = np.argsort(face_origin, kind="stable")
+    if len(polygons) > 1 or polygons[0][1].shape[1] > 3:
+        order = np.argsort(face_origin, kind="stable")
+        F, face_origin = F[order], face_origin[order]
     V = np.asarray(vertices, dtype=np.float64)
     if len(V) == 0:
         raise MeshError(f"{name}: the file has faces but no vertices")
-    _check_vertices_and_indices(V, F, name)
-    mesh = Mesh(V, F[order], face_origin[order], n_source, name)
+    _check_vertices_and_indices(V, F, name, face_origin)
+    mesh = Mesh(V, F, face_origin, n_source, name)
     if not np.any(mesh.face_areas > 0):
         raise MeshError(f"{name}: all {n_source} faces are degenerate (zero area)")
     return mesh
 
 
-def _group_polygons(counts: np.ndarray, rows: list[np.ndarray]) -> list[tuple[int, np.ndarray]]:
+def _group_polygons(counts: np.ndarray, rows: list) -> list[tuple[int, np.ndarray]]:
     """Split variable-length faces into consecutive blocks of equal size.
 
     ``rows[i]`` holds the indices of face ``i``; returns ``(first face index, (b, c) block)``.
@@ -278,6 +437,36 @@ def _group_polygons(counts: np.ndarray, rows: list[np.ndarray]) -> list[tuple[in
             for s, e in zip(starts, ends)]
 
 
+def _tokens_as_numbers(text: str) -> np.ndarray | None:
+    """All whitespace-separated numbers of ``text`` as float64, or None if one is not a number."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        try:
+            return np.fromstring(text, dtype=np.float64, sep=" ")
+        except (ValueError, DeprecationWarning):
+            return None
+
+
+def _uniform_faces(values: np.ndarray, start: int, n_faces: int, extra: int = 0) -> np.ndarray | None:
+    """Faces stored as ``c i1 .. ic [extra values]`` records with one c for all: (n, c) int64."""
+    if n_faces == 0 or start >= len(values):
+        return None
+    c = values[start]
+    if not (np.isfinite(c) and c == int(c) and 3 <= c <= 1 << 16):
+        return None
+    c = int(c)
+    record = c + 1 + extra
+    if len(values) < start + record * n_faces:
+        return None
+    table = values[start:start + record * n_faces].reshape(n_faces, record)
+    if np.any(table[:, 0] != c):
+        return None
+    indices = table[:, 1:c + 1]
+    if np.any(indices != np.round(indices)) or np.any(np.abs(indices) > 2**62):
+        return None
+    return indices.astype(np.int64)
+
+
 # ----------------------------------------------------------------------------- OFF
 
 
@@ -286,22 +475,96 @@ def _data_lines(text: str) -> list[str]:
     return [line for line in lines if line]
 
 
+def _off_header(text: str) -> tuple[str, int, int, int] | None:
+    """Keyword, vertex and face counts and the offset of the body of an OFF text, or None.
+
+    The counts follow the keyword on its line or on the next non-comment line.
+    """
+    position, data_lines = 0, []
+    while len(data_lines) < 2 and position < len(text):
+        end = text.find("\n", position)
+        end = len(text) if end < 0 else end + 1
+        tokens = text[position:end].split("#", 1)[0].split()
+        position = end
+        if tokens:
+            data_lines.append(tokens)
+            if len(data_lines) == 1 and len(tokens) > 1:
+                break
+    if not data_lines or not data_lines[0][0].upper().endswith("OFF"):
+        return None
+    keyword = data_lines[0][0]
+    counts = data_lines[0][1:] if len(data_lines[0]) > 1 else (data_lines[1] if len(data_lines) > 1 else [])
+    if len(counts) < 2 or any(t.upper() == "BINARY" for t in counts):
+        return None
+    try:
+        n_vertices, n_faces = int(counts[0]), int(counts[1])
+    except ValueError:
+        return None
+    if n_vertices < 0 or n_faces < 0:
+        return None
+    return keyword, n_vertices, n_faces, position
+
+
 def _read_off(data: bytes, path: Path) -> tuple[np.ndarray, list]:
     name = str(path)
-    if b"\0" in data[:_MAX_HEADER_BYTES] and not data.lstrip().startswith(b"OFF BINARY"):
-        raise MeshError(f"{name}: not a text OFF file")
-    lines = _data_lines(data.decode("ascii", errors="strict"))
+    if data.lstrip()[:3].upper() == b"OFF" and b"BINARY" in data[:64].upper().split(b"\n", 1)[0]:
+        raise MeshError(f"{name}: binary OFF is not supported; convert it to PLY")
+    if b"\0" in data[:_MAX_HEADER_BYTES]:
+        raise MeshError(f"{name}: not a text OFF file (it contains binary data)")
+    try:
+        text = data.decode("ascii")
+    except UnicodeDecodeError:
+        text = data.decode("utf-8", errors="replace")  # non-ASCII comments are harmless
+    header = _off_header(text)
+    if header is not None and header[0].upper() == "OFF":
+        fast = _read_off_fast(text, header, name)
+        if fast is not None:
+            return fast
+    return _read_off_lines(text, name)
+
+
+def _read_off_fast(text: str, header: tuple[str, int, int, int], name: str) -> tuple[np.ndarray, list] | None:
+    """Plain OFF with one polygon size and no colours, parsed by numpy in one pass."""
+    _, n_vertices, n_faces, body = header
+    if "#" in text[body:]:
+        text = re.sub(r"#[^\n]*", " ", text[body:])
+        body = 0
+    values = _tokens_as_numbers(text[body:])
+    if values is None or len(values) < 3 * n_vertices:
+        return None
+    start = 3 * n_vertices
+    if n_faces == 0:
+        faces = np.zeros((0, 3), np.int64)
+    else:
+        faces = _uniform_faces(values, start, n_faces)
+        if faces is None:
+            return None
+    if len(values) != start + (faces.shape[1] + 1) * n_faces:
+        return None  # edges, colours, or a wrong count: the line reader says which
+    vertices = values[:start].reshape(n_vertices, 3)
+    return vertices, [(0, faces)] if n_faces else []
+
+
+def _read_off_lines(text: str, name: str) -> tuple[np.ndarray, list]:
+    lines = _data_lines(text)
+    if not lines:
+        raise MeshError(f"{name}: missing OFF header (the file holds only comments)")
     head = lines[0].split()
     keyword = head[0].upper()
     if not keyword.endswith("OFF"):
         raise MeshError(f"{name}: missing OFF header (first line is {lines[0][:40]!r})")
     if "BINARY" in (t.upper() for t in head[1:]):
         raise MeshError(f"{name}: binary OFF is not supported; convert it to PLY")
+    if len(head) == 1 and len(lines) < 2:
+        raise MeshError(f"{name}: OFF header lacks vertex and face counts")
     counts_tokens = head[1:] if len(head) > 1 else lines[1].split()
     body = lines[1:] if len(head) > 1 else lines[2:]
     if len(counts_tokens) < 2:
         raise MeshError(f"{name}: OFF header lacks vertex and face counts")
-    n_vertices, n_faces = int(counts_tokens[0]), int(counts_tokens[1])
+    try:
+        n_vertices, n_faces = int(counts_tokens[0]), int(counts_tokens[1])
+    except ValueError:
+        raise MeshError(f"{name}: OFF header counts are not integers ({' '.join(counts_tokens[:3])!r})") from None
     if n_vertices < 0 or n_faces < 0:
         raise MeshError(f"{name}: negative counts in the OFF header")
     if n_vertices + n_faces > len(body):
@@ -312,16 +575,18 @@ def _read_off(data: bytes, path: Path) -> tuple[np.ndarray, list]:
     vertices = _parse_vertex_lines(body[:n_vertices], name)
     face_rows = [line.split() for line in body[n_vertices:n_vertices + n_faces]]
     counts = np.array([int(row[0]) for row in face_rows], dtype=np.int64)
-    if np.any(counts < 0) or any(len(row) < c + 1 for row, c in zip(face_rows, counts)):
-        raise MeshError(f"{name}: truncated or malformed face line")
+    bad = np.flatnonzero((counts < 0) | (np.array([len(r) for r in face_rows], dtype=np.int64) < counts + 1))
+    if len(bad):
+        raise MeshError(f"{name}: truncated or malformed line of face {bad[0]}")
     rows = [row[1:c + 1] for row, c in zip(face_rows, counts)]
     return vertices, _group_polygons(counts, rows)
 
 
 def _parse_vertex_lines(lines: list[str], name: str) -> np.ndarray:
     rows = [line.split()[:3] for line in lines]
-    if any(len(r) < 3 for r in rows):
-        raise MeshError(f"{name}: a vertex line has fewer than 3 coordinates")
+    short = [i for i, r in enumerate(rows) if len(r) < 3]
+    if short:
+        raise MeshError(f"{name}: vertex {short[0]} has fewer than 3 coordinates")
     return np.array(rows, dtype=np.float64).reshape(len(rows), 3)
 
 
@@ -329,22 +594,29 @@ def _parse_vertex_lines(lines: list[str], name: str) -> np.ndarray:
 
 
 def _read_obj(data: bytes, path: Path) -> tuple[np.ndarray, list]:
+    if b"\0" in data[:_MAX_HEADER_BYTES]:
+        raise MeshError(f"{path}: not a text OBJ file (it contains binary data)")
     text = data.decode("utf-8", errors="replace")
     vertex_rows, face_rows, vertex_count_at_face = [], [], []
     for line in text.splitlines():
-        if line.startswith("v "):
-            vertex_rows.append(line.split()[1:4])
-        elif line.startswith("f "):
-            face_rows.append([int(tok.split("/", 1)[0]) for tok in line.split()[1:]])
+        tokens = line.split()
+        if not tokens:
+            continue
+        if tokens[0] == "v":
+            vertex_rows.append(tokens[1:4])
+        elif tokens[0] == "f":
+            face_rows.append([int(tok.split("/", 1)[0]) for tok in tokens[1:]])
             vertex_count_at_face.append(len(vertex_rows))
-    if any(len(r) < 3 for r in vertex_rows):
-        raise MeshError(f"{path}: a vertex line has fewer than 3 coordinates")
+    short = [i for i, r in enumerate(vertex_rows) if len(r) < 3]
+    if short:
+        raise MeshError(f"{path}: vertex {short[0] + 1} has fewer than 3 coordinates")
     vertices = np.array(vertex_rows, dtype=np.float64).reshape(len(vertex_rows), 3)
     counts = np.array([len(r) for r in face_rows], dtype=np.int64)
-    rows = [
-        [i - 1 if i > 0 else n_before + i for i in row]  # OBJ is 1-based; negatives are relative
-        for row, n_before in zip(face_rows, vertex_count_at_face)
-    ]
+    rows = []
+    for face, (row, n_before) in enumerate(zip(face_rows, vertex_count_at_face)):
+        if 0 in row:
+            raise MeshError(f"{path}: face {face} uses vertex index 0 (OBJ indices start at 1)")
+        rows.append([i - 1 if i > 0 else n_before + i for i in row])  # 1-based; negatives are relative
     return vertices, _group_polygons(counts, rows)
 
 
@@ -365,25 +637,41 @@ class _PlyElement:
     properties: list[tuple[str, str, str | None]]  # (name, value type, list count type or None)
 
 
+def _ply_type(token: str, name: str) -> str:
+    try:
+        return _PLY_TYPES[token]
+    except KeyError:
+        raise MeshError(f"{name}: unknown PLY property type {token!r}") from None
+
+
 def _parse_ply_header(data: bytes, name: str) -> tuple[str, list[_PlyElement], int]:
     end = data.find(b"end_header", 0, _MAX_HEADER_BYTES)
     if not data.startswith(b"ply") or end < 0:
         raise MeshError(f"{name}: not a PLY file (missing 'ply' magic or 'end_header')")
-    body_start = data.index(b"\n", end) + 1
+    newline = data.find(b"\n", end)
+    if newline < 0:
+        raise MeshError(f"{name}: truncated file: nothing after 'end_header'")
+    body_start = newline + 1
     fmt, elements = None, []
-    for raw in data[:end].decode("ascii").splitlines()[1:]:
+    for raw in data[:end].decode("ascii", errors="replace").splitlines()[1:]:
         tokens = raw.split()
         if not tokens or tokens[0] in ("comment", "obj_info"):
             continue
-        if tokens[0] == "format":
-            fmt = tokens[1]
-        elif tokens[0] == "element":
-            elements.append(_PlyElement(tokens[1], int(tokens[2]), []))
-        elif tokens[0] == "property" and elements:
-            if tokens[1] == "list":
-                elements[-1].properties.append((tokens[4], _PLY_TYPES[tokens[3]], _PLY_TYPES[tokens[2]]))
-            else:
-                elements[-1].properties.append((tokens[2], _PLY_TYPES[tokens[1]], None))
+        try:
+            if tokens[0] == "format":
+                fmt = tokens[1]
+            elif tokens[0] == "element":
+                elements.append(_PlyElement(tokens[1], int(tokens[2]), []))
+            elif tokens[0] == "property" and elements:
+                if tokens[1] == "list":
+                    elements[-1].properties.append(
+                        (tokens[4], _ply_type(tokens[3], name), _ply_type(tokens[2], name)))
+                else:
+                    elements[-1].properties.append((tokens[2], _ply_type(tokens[1], name), None))
+        except MeshError:
+            raise
+        except (IndexError, ValueError):
+            raise MeshError(f"{name}: malformed PLY header line {raw.strip()[:60]!r}") from None
     if fmt not in ("ascii", "binary_little_endian", "binary_big_endian"):
         raise MeshError(f"{name}: unknown PLY format {fmt!r}")
     if any(e.count < 0 for e in elements):
@@ -397,6 +685,8 @@ def _read_ply(data: bytes, path: Path) -> tuple[np.ndarray, list]:
     by_name = {e.name: e for e in elements}
     if "vertex" not in by_name:
         raise MeshError(f"{name}: PLY file has no vertex element")
+    if not {"x", "y", "z"} <= {p[0] for p in by_name["vertex"].properties}:
+        raise MeshError(f"{name}: PLY vertices lack x, y, z")
     if "face" not in by_name or by_name["face"].count == 0:
         if "tristrips" in by_name:
             raise MeshError(f"{name}: PLY triangle strips are not supported; store faces instead")
@@ -405,11 +695,7 @@ def _read_ply(data: bytes, path: Path) -> tuple[np.ndarray, list]:
         parsed = _read_ply_ascii(data[offset:], elements, name)
     else:
         parsed = _read_ply_binary(data, offset, elements, "<" if fmt.endswith("little_endian") else ">", name)
-    vertex = by_name["vertex"]
-    columns = [p[0] for p in vertex.properties]
-    if not {"x", "y", "z"} <= set(columns):
-        raise MeshError(f"{name}: PLY vertices lack x, y, z")
-    vertices = np.stack([parsed["vertex"][axis] for axis in "xyz"], axis=1).astype(np.float64)
+    vertices = np.stack([np.asarray(parsed["vertex"][axis]) for axis in "xyz"], axis=1).astype(np.float64)
     return vertices, parsed["face"]
 
 
@@ -421,25 +707,66 @@ def _face_list_property(element: _PlyElement, name: str) -> int:
 
 
 def _read_ply_ascii(body: bytes, elements: list[_PlyElement], name: str) -> dict:
-    lines = [line for line in body.decode("ascii").splitlines() if line.strip()]
+    text = body.decode("ascii", errors="replace")
+    fast = _read_ply_ascii_fast(text, elements, name)
+    if fast is not None:
+        return fast
+    lines = [line for line in text.splitlines() if line.strip()]
     needed = sum(e.count for e in elements)
     if needed > len(lines):
         raise MeshError(f"{name}: truncated file: header declares {needed} element lines, found {len(lines)}")
+    if needed < len(lines):
+        raise MeshError(
+            f"{name}: wrong element count: header declares {needed} element lines, found {len(lines)}"
+        )
     out, start = {}, 0
     for element in elements:
         block = [line.split() for line in lines[start:start + element.count]]
         start += element.count
         if element.name == "vertex":
             cols = {p[0]: i for i, p in enumerate(element.properties)}
-            table = np.array([[r[cols[a]] for a in "xyz"] for r in block], dtype=np.float64)
-            out["vertex"] = {a: table[:, i] for i, a in enumerate("xyz")}
+            if any(len(r) < len(element.properties) for r in block):
+                raise MeshError(f"{name}: a PLY vertex line has fewer values than the header declares")
+            table = np.array([[r[cols[a]] for a in "xyz"] for r in block], dtype=np.float64).reshape(-1, 3)
+            out["vertex"] = {a: table[:, i].reshape(-1) for i, a in enumerate("xyz")}
         elif element.name == "face":
             if _face_list_property(element, name) != 0:
                 raise MeshError(f"{name}: PLY face lists must come first in the face element")
             counts = np.array([int(r[0]) for r in block], dtype=np.int64)
-            if any(len(r) < c + 1 for r, c in zip(block, counts)):
-                raise MeshError(f"{name}: truncated or malformed face line")
+            bad = np.flatnonzero((counts < 0) | (np.array([len(r) for r in block], dtype=np.int64) < counts + 1))
+            if len(bad):
+                raise MeshError(f"{name}: truncated or malformed line of face {bad[0]}")
             out["face"] = _group_polygons(counts, [r[1:c + 1] for r, c in zip(block, counts)])
+    return out
+
+
+def _read_ply_ascii_fast(text: str, elements: list[_PlyElement], name: str) -> dict | None:
+    """ASCII PLY whose faces all have one size, parsed by numpy in one pass (None otherwise)."""
+    values = _tokens_as_numbers(text)
+    if values is None:
+        return None
+    out, position = {}, 0
+    for element in elements:
+        lists = [i for i, p in enumerate(element.properties) if p[2] is not None]
+        if not lists:
+            width = len(element.properties)
+            if len(values) < position + width * element.count:
+                return None
+            table = values[position:position + width * element.count].reshape(element.count, width)
+            position += width * element.count
+            if element.name == "vertex":
+                cols = {p[0]: i for i, p in enumerate(element.properties)}
+                out["vertex"] = {a: table[:, cols[a]] for a in "xyz"}
+        elif element.name == "face" and lists == [0] and element.properties[0][0] in ("vertex_indices", "vertex_index"):
+            faces = _uniform_faces(values, position, element.count, extra=len(element.properties) - 1)
+            if faces is None:
+                return None
+            out["face"] = [(0, faces)]
+            position += (faces.shape[1] + len(element.properties)) * element.count
+        else:
+            return None
+    if position != len(values) or "vertex" not in out or "face" not in out:
+        return None
     return out
 
 
@@ -460,6 +787,11 @@ def _read_ply_binary(data: bytes, offset: int, elements: list[_PlyElement], orde
             )
         out[element.name] = np.frombuffer(data, dtype, element.count, offset)
         offset += size
+    trailing = len(data) - offset
+    if trailing > 0 and data[offset:].strip(b" \t\r\n\0"):
+        raise MeshError(
+            f"{name}: wrong element count: {trailing} bytes follow the last element the header declares"
+        )
     return out
 
 
@@ -479,12 +811,13 @@ def _read_binary_faces(data: bytes, offset: int, element: _PlyElement, order: st
     if offset + count_dtype.itemsize > len(data):
         raise MeshError(f"{name}: truncated file: no face data")
     c = int(np.frombuffer(data, count_dtype, 1, offset)[0])
-    uniform = np.dtype([("n", count_dtype), ("i", index_dtype, (c,))] + extra)
-    end = offset + uniform.itemsize * n
-    if c >= 3 and end <= len(data):
-        table = np.frombuffer(data, uniform, n, offset)
-        if np.all(table["n"] == c):
-            return [(0, table["i"].astype(np.int64))], end
+    if 3 <= c <= 1 << 16:
+        uniform = np.dtype([("n", count_dtype), ("i", index_dtype, (c,))] + extra)
+        end = offset + uniform.itemsize * n
+        if end <= len(data):
+            table = np.frombuffer(data, uniform, n, offset)
+            if np.all(table["n"] == c):
+                return [(0, table["i"].astype(np.int64))], end
     return _read_binary_faces_mixed(data, offset, n, count_dtype, index_dtype, extra, name)
 
 
@@ -500,7 +833,10 @@ def _read_binary_faces_mixed(data, offset, n, count_dtype, index_dtype, extra, n
     for i in range(n):
         c = int(np.frombuffer(data, count_dtype, 1, offset)[0])
         offset += count_dtype.itemsize
-        if offset + c * index_dtype.itemsize > len(data):
+        if c < 3:
+            raise MeshError(f"{name}: face {i} has {c} vertices (a face needs at least 3; "
+                            f"or a wrong element count)")
+        if offset + c * index_dtype.itemsize + extra_size > len(data):
             raise MeshError(f"{name}: truncated file: face {i} runs past the end")
         rows.append(np.frombuffer(data, index_dtype, c, offset))
         counts[i] = c
@@ -524,7 +860,22 @@ def _read_trimesh(data: bytes, path: Path) -> tuple[np.ndarray, list]:
 
 
 def decimate(vertices: np.ndarray, faces: np.ndarray, target: int) -> tuple[np.ndarray, np.ndarray]:
-    """Compact ``faces`` and decimate them to about ``target`` faces with fast-simplification.
+    """Compact ``faces`` and decimate them to about ``target`` faces.
+
+    Quadric decimation (fast-simplification) alone is slow on large inputs (it sweeps every
+    triangle once per pass) and stalls far above the target on meshes with near-coincident
+    vertices: a collapse onto a point where a neighbour already sits makes a zero-normal
+    triangle, which its flip test rejects, and quadric decimation of a subdivided (piecewise
+    planar) mesh puts whole clusters of vertices on the same plane intersections. So:
+
+    1. edges shorter than ``_WELD_FRACTION`` of the mean edge length are collapsed and
+       degenerate or duplicate triangles dropped;
+    2. an input more than ``_CLUSTER_RATIO`` times the target is first reduced to about
+       ``_CLUSTER_FACES`` times the target by vertex clustering on a grid, in which a cell's
+       vertices merge only when they are connected inside the cell (so two sheets that pass
+       through one cell, e.g. the sides of a thin part, stay apart);
+    3. quadric decimation then makes the final mesh, in up to ``_QEM_PASSES`` passes (each
+       pass re-initialises the normals its flip test compares against).
 
     Parameters
     ----------
@@ -539,12 +890,125 @@ def decimate(vertices: np.ndarray, faces: np.ndarray, target: int) -> tuple[np.n
     -------
     V : (n', 3) float64 array
     F : (f', 3) int64 array
+        About ``target`` faces (at most ``_TOLERANCE * target`` unless the surface cannot be
+        simplified further without flipping triangles).
     """
+    faces = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
     faces = faces[(faces[:, 0] != faces[:, 1]) & (faces[:, 1] != faces[:, 2]) & (faces[:, 2] != faces[:, 0])]
-    used, compact = np.unique(faces, return_inverse=True)
-    V, F = vertices[used], compact.reshape(-1, 3)
+    V, F = _compact(np.asarray(vertices, dtype=np.float64), faces)
     if len(F) > target:
-        V_small, F_small = fast_simplification.simplify(V, F.astype(np.int32), target_count=target)
-        if len(F_small) > 0:
-            V, F = V_small, F_small
+        if len(F) > _CLUSTER_RATIO * target:
+            V, F = _cluster_vertices(V, F, _CLUSTER_FACES * target)
+        V, F = _weld_short_edges(V, F)
+        for _ in range(_QEM_PASSES):
+            if len(F) <= _TOLERANCE * target:
+                break
+            V_small, F_small = fast_simplification.simplify(V, F.astype(np.int32), target_count=target)
+            if len(F_small) == 0 or len(F_small) >= len(F):
+                break
+            V, F = _weld_short_edges(np.asarray(V_small, dtype=np.float64), np.asarray(F_small, dtype=np.int64))
     return np.asarray(V, dtype=np.float64), np.asarray(F, dtype=np.int64)
+
+
+#: decimate: edges shorter than this fraction of the mean edge length are collapsed first.
+_WELD_FRACTION = 1e-2
+#: decimate: inputs over this many times the target are clustered on a grid first ...
+_CLUSTER_RATIO = 8
+#: ... down to about this many times the target.
+_CLUSTER_FACES = 4
+#: decimate: at most this many quadric decimation passes ...
+_QEM_PASSES = 4
+#: ... stopping once the face count is within this factor of the target.
+_TOLERANCE = 1.1
+
+
+def _compact(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Keep only the vertices that ``faces`` use, renumbered in their original order."""
+    if len(faces) == 0:
+        return vertices[:0], faces.reshape(0, 3)
+    if 8 * faces.size < len(vertices):
+        used, compact = np.unique(faces, return_inverse=True)
+        return vertices[used], compact.reshape(-1, 3)
+    used = np.zeros(len(vertices), dtype=bool)
+    used[faces.ravel()] = True
+    new_id = np.cumsum(used) - 1
+    return vertices[used], new_id[faces]
+
+
+def _merge_vertices(vertices: np.ndarray, faces: np.ndarray, group: np.ndarray,
+                    n_groups: int) -> tuple[np.ndarray, np.ndarray]:
+    """Merge every group of vertices into its mean; drop degenerate and duplicate triangles."""
+    count = np.bincount(group, minlength=n_groups)
+    V = np.stack([np.bincount(group, vertices[:, d], n_groups) for d in range(3)], axis=1)
+    V /= np.maximum(count, 1)[:, None]
+    F = group[faces]
+    F = F[(F[:, 0] != F[:, 1]) & (F[:, 1] != F[:, 2]) & (F[:, 2] != F[:, 0])]
+    # Triangles on the same three vertices: a pair of opposite orientations is a flat fin
+    # (a collapsed thin part) and both go; copies of one orientation are kept once.
+    order = np.argsort(F, axis=1)
+    key = np.take_along_axis(F, order, axis=1)
+    # orientation: +1 if the sorted order is a cyclic shift of the face's order, else -1
+    parity = np.where((order[:, 1] - order[:, 0]) % 3 == 1, 1, -1)
+    if n_groups < 2**21:
+        sort = np.argsort((key[:, 0] * n_groups + key[:, 1]) * n_groups + key[:, 2], kind="stable")
+    else:
+        sort = np.lexsort(key.T[::-1])
+    ordered = key[sort]
+    starts = np.ones(len(F), dtype=bool)
+    starts[1:] = np.any(ordered[1:] != ordered[:-1], axis=1)
+    group_of = np.cumsum(starts) - 1
+    net = np.bincount(group_of, weights=parity[sort])
+    # keep the first triangle of each group whose orientation has the majority
+    majority = np.sign(net)[group_of]
+    candidate = parity[sort] == majority
+    first_candidate = np.flatnonzero(candidate)
+    first_candidate = first_candidate[np.unique(group_of[first_candidate], return_index=True)[1]]
+    F = F[np.sort(sort[first_candidate])]
+    return _compact(V, F)
+
+
+def _vertex_components(n: int, a: np.ndarray, b: np.ndarray) -> tuple[int, np.ndarray]:
+    """Connected components of the graph on ``n`` vertices with edges ``(a, b)``."""
+    import scipy.sparse as sp
+    from scipy.sparse.csgraph import connected_components
+
+    graph = sp.csr_matrix((np.ones(len(a), dtype=np.int8), (a, b)), shape=(n, n))
+    return connected_components(graph, directed=False)
+
+
+def _weld_short_edges(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Collapse edges shorter than ``_WELD_FRACTION`` of the mean edge length."""
+    if len(faces) == 0:
+        return vertices, faces
+    a, b = faces.ravel(), faces[:, [1, 2, 0]].ravel()
+    d = vertices[a] - vertices[b]
+    length = np.sqrt(np.einsum("ij,ij->i", d, d))
+    short = length < _WELD_FRACTION * length.mean()
+    if not short.any():
+        return vertices, faces
+    n_groups, group = _vertex_components(len(vertices), a[short], b[short])
+    return _merge_vertices(vertices, faces, group, n_groups)
+
+
+def _cluster_vertices(vertices: np.ndarray, faces: np.ndarray, n_faces: int) -> tuple[np.ndarray, np.ndarray]:
+    """Vertex clustering on a grid sized for about ``n_faces`` faces.
+
+    A cell's vertices merge when they are connected by edges inside the cell; about three
+    faces per cell of area ``h^2`` come out (a surface crosses more cells than its area
+    suggests, and each cluster vertex has about two faces).
+    """
+    stride = max(1, len(faces) // 100_000)  # the area of a regular sample is plenty for a cell size
+    sample = faces[::stride]
+    a, b, c = (vertices[sample[:, i]] for i in range(3))
+    cross = np.cross(b - a, c - a)
+    area = 0.5 * np.sqrt(np.einsum("ij,ij->i", cross, cross)).sum() * (len(faces) / len(sample))
+    h = np.sqrt(3.0 * area / max(n_faces, 1))
+    if not h > 0:
+        return vertices, faces
+    cell = np.floor((vertices - vertices.min(axis=0)) / h).astype(np.int64)
+    dims = cell.max(axis=0) + 1
+    cell_id = (cell[:, 0] * dims[1] + cell[:, 1]) * dims[2] + cell[:, 2]
+    i, j = faces.ravel(), faces[:, [1, 2, 0]].ravel()
+    inside = cell_id[i] == cell_id[j]
+    n_groups, group = _vertex_components(len(vertices), i[inside], j[inside])
+    return _merge_vertices(vertices, faces, group, n_groups)

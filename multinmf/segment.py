@@ -25,6 +25,9 @@ from .mesh import Mesh, as_mesh
 from .nmf import INITS, SOLVERS, sparse_nmf
 
 METHODS = ("nmf", "spectral")
+#: ``n_segments="auto"``: k from the largest eigengap of the normalised affinity.
+AUTO_K = "auto"
+AUTO_K_MAX = 12
 RESOLUTIONS = ("multires", "full")
 
 
@@ -187,8 +190,8 @@ def segment_many(mesh_or_vertices: Any, F: Any = None, n_segments: Sequence[int]
     mesh_or_vertices : Mesh, trimesh.Trimesh, path, or (n, 3) float array
     F : (m, 3) int array, optional
         Faces, when vertices are given as an array.
-    n_segments : sequence of int
-        The values of k.
+    n_segments : sequence of int or "auto"
+        The values of k (``"auto"``: the largest eigengap of the normalised affinity, k ≤ 12).
     **params
         Any parameter of :class:`NMFSegmenter`.
 
@@ -227,8 +230,19 @@ def segment_problem(problem: AffinityProblem, n_segments: int, **params: Any) ->
     return _segment_full(problem, check_k(n_segments, problem.mesh.n_faces), options)
 
 
-def _segment_full(problem: AffinityProblem, k: int, params: Params) -> Segmentation:
+def resolve_k(problem: AffinityProblem, k: int | str) -> int:
+    """``k`` itself, or for ``"auto"`` the eigengap estimate on the problem's affinity."""
+    if k != AUTO_K:
+        return int(k)
+    from .spectral import eigengap_k
+
+    return eigengap_k(problem.affinity, k_max=min(AUTO_K_MAX, problem.mesh.n_faces - 1))
+
+
+def _segment_full(problem: AffinityProblem, k: int | str, params: Params) -> Segmentation:
     timer = Timer()
+    with timer.stage("choose_k"):
+        k = resolve_k(problem, k)
     with timer.stage(params.method):
         factors = factorize(problem, k, params)
     with timer.stage("labels"):
@@ -278,8 +292,9 @@ class NMFSegmenter:
 
     Parameters
     ----------
-    n_segments : int, default 5
-        Rank k of the factorisation (the number of parts sought).
+    n_segments : int or "auto", default 5
+        Rank k of the factorisation (the number of parts sought); ``"auto"`` picks k ≤ 12 from
+        the largest eigengap of the normalised affinity.
     method : {"nmf", "spectral"}, default "nmf"
         ``spectral`` is the Liu & Zhang baseline on the same affinity.
     resolution : {"multires", "full"}, default "multires"
@@ -423,9 +438,12 @@ def _make_params(params: dict[str, Any]) -> Params:
     return Params(**params)
 
 
-def check_k(k: Any, n_faces: int) -> int:
+def check_k(k: Any, n_faces: int) -> int | str:
+    """Validate a number of segments against a face count; ``"auto"`` passes through."""
+    if k == AUTO_K:
+        return k
     if isinstance(k, bool) or not isinstance(k, numbers.Integral):
-        raise ParameterError(f"n_segments must be an integer, got {k!r}")
+        raise ParameterError(f"n_segments must be an integer or 'auto', got {k!r}")
     if k < 1:
         raise ParameterError(f"n_segments must be at least 1, got {k}")
     if k > n_faces:

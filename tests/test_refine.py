@@ -1,0 +1,61 @@
+"""Band and patch construction of the boundary refinement, and projection from a proxy."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.sparse.csgraph import connected_components
+
+from multinmf import datasets
+from multinmf.graph import dual_graph
+from multinmf.mesh import as_mesh
+from multinmf.metrics import compare
+from multinmf.multires import build_proxy
+from multinmf.refine import band_patches, boundary_band
+
+
+@pytest.fixture(scope="module")
+def hand():
+    shape = datasets.make("hand", 8000)
+    mesh = as_mesh(shape.vertices, shape.faces)
+    return shape, mesh, dual_graph(mesh)
+
+
+def boundary_faces(graph, labels):
+    i, j = graph.pairs.T
+    cut = labels[i] != labels[j]
+    return np.unique(np.r_[i[cut], j[cut]])
+
+
+def test_projection_from_a_decimated_proxy_keeps_the_true_parts(hand):
+    shape, mesh, graph = hand
+    proxy = build_proxy(mesh, graph, 1500, 0.005)
+    assert proxy.decimated and 1400 <= proxy.mesh.n_faces <= 1600
+    # majority true label of the full faces mapped to each proxy face, projected back
+    votes = np.zeros((proxy.mesh.n_faces, shape.n_parts))
+    np.add.at(votes, (proxy.nearest, shape.labels), 1)
+    projected = votes.argmax(axis=1)[proxy.nearest]
+    assert compare(shape.vertices, shape.faces, projected, shape.labels)["ri"] <= 0.05
+
+
+@pytest.mark.parametrize("width", [0.05, 0.2])
+def test_band_contains_every_boundary_face_and_patches_partition_it(hand, width):
+    shape, mesh, graph = hand
+    band = boundary_band(mesh, graph, shape.labels, width)
+    assert band[boundary_faces(graph, shape.labels)].all()
+    assert 0 < band.sum() < mesh.n_faces
+    patch = band_patches(mesh, graph, band, 4 * width)
+    assert np.all((patch >= 0) == band)  # every band face in exactly one patch, nothing else
+    ids = np.unique(patch[band])
+    assert np.array_equal(ids, np.arange(len(ids)))
+    adjacency = graph.adjacency().tocsr()
+    for p in ids[:: max(1, len(ids) // 10)]:
+        members = np.flatnonzero(patch == p)
+        assert connected_components(adjacency[members][:, members], directed=False)[0] == 1
+
+
+def test_band_grows_with_width_and_is_empty_without_boundaries(hand):
+    shape, mesh, graph = hand
+    narrow, wide = (boundary_band(mesh, graph, shape.labels, w).sum() for w in (0.05, 0.2))
+    assert narrow < wide
+    assert not boundary_band(mesh, graph, np.zeros(mesh.n_faces, dtype=int), 0.2).any()
