@@ -1,4 +1,4 @@
-# multinmf: make demo | make test | make segment MESH=path K=5 | make install | make timing | make bench | make experiments
+# multinmf: make demo | make test | make segment MESH=path K=5 | make install | make timing | make bench | make evaluate | make experiments
 PYTHON ?= python3
 VENV ?= .venv
 BIN := $(VENV)/bin
@@ -8,7 +8,7 @@ OUT ?= out
 MESH ?=
 K ?= 5
 
-.PHONY: install test demo segment timing bench experiments clean
+.PHONY: install test demo segment timing bench evaluate experiments clean
 
 $(BIN)/multinmf: pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -41,9 +41,18 @@ timing: install
 bench: install
 	$(BIN)/python experiments/bench_scaling.py
 
+evaluate: install
+	$(BIN)/multinmf evaluate --psb $(MULTINMF_DATA)/psb --method nmf --out experiments/results/evaluate_nmf
+	$(BIN)/multinmf evaluate --psb $(MULTINMF_DATA)/psb --method spectral --out experiments/results/evaluate_spectral
+
 experiments: install
 	$(BIN)/python experiments/multires_agreement.py
 	$(BIN)/python experiments/refinement.py
+	$(BIN)/python experiments/nmf_vs_spectral.py
+	$(BIN)/python experiments/sparsity.py
+	$(BIN)/python experiments/hierarchy.py
+	$(BIN)/python experiments/solvers.py
+	$(BIN)/python experiments/figures.py
 
 clean:
 	rm -rf $(OUT) .pytest_cache

@@ -14,6 +14,7 @@ from typing import Sequence
 
 from . import __version__
 from .errors import MultinmfError, ParameterError
+from .batch import add_batch_parser, run_batch
 from .evaluate import add_evaluate_parser, run_evaluate
 
 EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_INTERRUPTED = 0, 1, 2, 130
@@ -115,6 +116,7 @@ def build_parser() -> argparse.ArgumentParser:
     cmp_.add_argument("--json", help="also write the metrics as JSON ('-' for stdout only)")
 
     add_evaluate_parser(commands)
+    add_batch_parser(commands)
     return parser
 
 
@@ -257,7 +259,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     except SystemExit as exit_:  # argparse has printed its usage message
         return exit_.code if isinstance(exit_.code, int) else (EXIT_OK if exit_.code is None else EXIT_USAGE)
     runner = {"segment": run_segment, "generate": run_generate, "compare": run_compare,
-              "evaluate": run_evaluate}[args.command]
+              "evaluate": run_evaluate, "batch": run_batch}[args.command]
     try:
         return runner(args)
     except MultinmfError as err:

@@ -11,6 +11,7 @@ The local distance between two faces that share an edge mixes a geodesic and an 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 from typing import Callable
 
 import numpy as np
@@ -46,11 +47,36 @@ class DualGraph:
         return connected_components(self.adjacency(), directed=False)
 
     def adjacency(self, weights: np.ndarray | None = None) -> sp.csr_matrix:
-        """Symmetric (m, m) sparse matrix with ``weights`` (default 1) on the pairs."""
-        w = np.ones(len(self.pairs)) if weights is None else weights
-        i, j = self.pairs.T
+        """Symmetric (m, m) sparse matrix with ``weights`` (default 1) on the pairs.
+
+        The sparsity pattern is computed once per graph; each call only gathers the weights.
+        """
+        indptr, indices, entry_pair = self._csr_pattern
+        if weights is None:
+            data = np.ones(len(indices))
+        else:
+            data = np.asarray(weights, dtype=np.float64)[entry_pair]
         m = self.n_faces
-        return sp.coo_matrix((np.r_[w, w], (np.r_[i, j], np.r_[j, i])), shape=(m, m)).tocsr()
+        # copies: callers may edit the matrix in place (e.g. eliminate_zeros)
+        return sp.csr_matrix((data, indices.copy(), indptr.copy()), shape=(m, m))
+
+    @cached_property
+    def _csr_pattern(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(indptr, indices, entry_pair)`` of the symmetric pattern, rows sorted by column.
+
+        Every pair ``(i, j)`` appears as entries ``(i, j)`` and ``(j, i)``; ``entry_pair`` is
+        the pair index of each stored entry.
+        """
+        m, e = self.n_faces, len(self.pairs)
+        i, j = self.pairs[:, 0], self.pairs[:, 1]
+        rows, cols = np.concatenate([i, j]), np.concatenate([j, i])
+        pair_id = np.concatenate([np.arange(e), np.arange(e)])
+        key = rows * np.int64(max(m, 1)) + cols
+        order = np.argsort(key)
+        index_type = np.int32 if m < 2**31 else np.int64
+        indptr = np.zeros(m + 1, dtype=index_type)
+        np.cumsum(np.bincount(rows, minlength=m), out=indptr[1:])
+        return indptr, cols[order].astype(index_type), pair_id[order]
 
 
 def dual_graph(mesh: Mesh) -> DualGraph:
@@ -62,36 +88,63 @@ def dual_graph(mesh: Mesh) -> DualGraph:
     Returns
     -------
     DualGraph
+        Pairs sorted by ``(i, j)``.
     """
     F = mesh.welded_faces
     m = len(F)
-    edges = np.sort(F[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
-    face_of_edge = np.repeat(np.arange(m, dtype=np.int64), 3)
-    keep = edges[:, 0] != edges[:, 1]  # an edge of a degenerate face joining a vertex to itself
-    edges, face_of_edge = edges[keep], face_of_edge[keep]
-    n_vertices = int(F.max()) + 1
-    _, edge_id, counts = np.unique(edges[:, 0] * n_vertices + edges[:, 1], return_inverse=True,
-                                   return_counts=True)
-    order = np.argsort(edge_id, kind="stable")
-    sorted_faces, sorted_edges = face_of_edge[order], edges[order]
-    sizes = counts[edge_id[order]]
-    starts = np.flatnonzero(np.r_[True, edge_id[order][1:] != edge_id[order][:-1]])
+    a, b = F.ravel(), F[:, [1, 2, 0]].ravel()
+    lo, hi = np.minimum(a, b), np.maximum(a, b)
+    n_vertices = int(hi.max()) + 1 if len(hi) else 0
+    key = lo * n_vertices + hi
+    keep = lo != hi  # an edge of a degenerate face joining a vertex to itself
+    if keep.all():
+        order = np.argsort(key)
+        sorted_faces = order // 3  # edge e belongs to face e // 3
+    else:
+        kept = np.flatnonzero(keep)
+        order = kept[np.argsort(key[kept])]
+        sorted_faces = order // 3
+    if len(order) == 0:
+        return DualGraph(np.zeros((0, 2), np.int64), np.zeros((0, 2), np.int64), m)
+    key = key[order]
+    starts = np.flatnonzero(np.r_[True, key[1:] != key[:-1]])
+    sizes = np.diff(np.r_[starts, len(key)])
 
-    pairs, shared = [], []
-    for size in np.unique(counts[counts >= 2]):
-        group_starts = starts[sizes[starts] == size]
-        members = sorted_faces[group_starts[:, None] + np.arange(size)]
-        a, b = np.triu_indices(size, 1)
-        pairs.append(np.stack([members[:, a].ravel(), members[:, b].ravel()], axis=1))
-        shared.append(np.repeat(sorted_edges[group_starts], len(a), axis=0))
+    pairs, shared, group_size = [], [], []
+    counts = np.bincount(sizes)
+    for size in np.flatnonzero(counts[2:]) + 2:
+        group_starts = starts[sizes == size]
+        edge = np.stack(np.divmod(key[group_starts], n_vertices), axis=1)
+        if size == 2:  # the manifold case
+            a, b = sorted_faces[group_starts], sorted_faces[group_starts + 1]
+            pairs.append(np.stack([np.minimum(a, b), np.maximum(a, b)], axis=1))
+            shared.append(edge)
+        else:
+            members = np.sort(sorted_faces[group_starts[:, None] + np.arange(size)], axis=1)
+            first, second = np.triu_indices(size, 1)
+            pairs.append(np.stack([members[:, first].ravel(), members[:, second].ravel()], axis=1))
+            shared.append(np.repeat(edge, len(first), axis=0))
+        group_size.append(np.full(len(pairs[-1]), size))
     if not pairs:
         return DualGraph(np.zeros((0, 2), np.int64), np.zeros((0, 2), np.int64), m)
-    pairs = np.sort(np.concatenate(pairs), axis=1)
-    shared = np.concatenate(shared)
+    pairs = np.concatenate(pairs) if len(pairs) > 1 else pairs[0]
+    shared = np.concatenate(shared) if len(shared) > 1 else shared[0]
     valid = pairs[:, 0] != pairs[:, 1]
-    pairs, shared = pairs[valid], shared[valid]
-    _, first = np.unique(pairs[:, 0] * m + pairs[:, 1], return_index=True)
-    return DualGraph(pairs[first], shared[first], m)
+    if not valid.all():
+        pairs, shared = pairs[valid], shared[valid]
+        group_size = [np.concatenate(group_size)[valid]]
+    pair_key = pairs[:, 0] * np.int64(m) + pairs[:, 1]
+    order = np.argsort(pair_key)
+    pair_key = pair_key[order]
+    repeated = pair_key[1:] == pair_key[:-1]
+    if repeated.any():
+        # faces sharing several edges (duplicate faces): keep the shared edge of the smallest
+        # edge group, then the lowest edge
+        size = np.concatenate(group_size)
+        order = np.lexsort((shared[:, 1], shared[:, 0], size, pairs[:, 1], pairs[:, 0]))
+        pair_key = pairs[order, 0] * np.int64(m) + pairs[order, 1]
+        order = order[np.r_[True, pair_key[1:] != pair_key[:-1]]]
+    return DualGraph(pairs[order], shared[order], m)
 
 
 def local_distances(
@@ -164,7 +217,9 @@ def geodesic_distances(
     rows = max(1, block_bytes // (8 * m))
     for start in range(0, m, rows):
         stop = min(m, start + rows)
-        out[start:stop] = dijkstra(csr, directed=False, indices=np.arange(start, stop))
+        # the adjacency is symmetric: directed=True gives the same distances without scipy
+        # building the transpose for every block
+        out[start:stop] = dijkstra(csr, directed=True, indices=np.arange(start, stop))
         if progress is not None:
             progress(stop - start)
     return out

@@ -11,7 +11,13 @@ labelling that no expansion move improves is within a factor 2 of the global min
 unary costs are non-negative, and is the global minimum when there are only two labels.
 
 Every cut is computed by scipy's Dinic max-flow, which takes int32 capacities only; see
-:func:`_integer_capacities` for the scaling.
+:func:`_integer_capacities` for the scaling. An edge between two movable nodes is one edge each
+way (not one edge plus terminal capacities), which keeps the flow to route small.
+
+:func:`alpha_expansion_by_parts` splits a problem with fixed nodes into its independent connected
+parts and solves each with only the labels present in it; a two-label part takes one exact cut.
+On a refinement band (one part per boundary, two labels each) this is several times faster than
+expansion cycles over the whole band and over every label.
 """
 
 from __future__ import annotations
@@ -19,7 +25,7 @@ from __future__ import annotations
 import numpy as np
 import scipy.sparse as sp
 from numpy.typing import ArrayLike
-from scipy.sparse.csgraph import breadth_first_order, maximum_flow
+from scipy.sparse.csgraph import breadth_first_order, connected_components, maximum_flow
 
 from .errors import ParameterError
 
@@ -100,11 +106,101 @@ def alpha_expansion(
         return labels
 
     active = (edges[:, 0] != edges[:, 1]) & (weights > 0)
+    return _expand(unary, edges[active], weights[active], labels, free, max_cycles)
+
+
+def alpha_expansion_by_parts(
+    unary: ArrayLike,
+    edges: ArrayLike,
+    weights: ArrayLike,
+    labels: ArrayLike,
+    fixed: ArrayLike,
+    *,
+    max_cycles: int = 5,
+) -> np.ndarray:
+    """:func:`alpha_expansion` run separately on every connected part of the free nodes.
+
+    With ``fixed`` nodes held, the energy splits into one independent problem per connected
+    component of the graph on the free nodes. Each part is solved with only the labels that
+    occur in it or on its fixed neighbours (a label that occurs nowhere near a part cannot
+    lower its energy unless its unary cost is the lowest somewhere, which the initial labels
+    rule out when they are the argmin of ``unary``); a part with two such labels gets one exact
+    binary cut instead of expansion cycles.
+
+    Parameters are those of :func:`alpha_expansion`; ``labels`` and ``fixed`` are required.
+
+    Returns
+    -------
+    (n,) int64 array
+        Labels whose energy is at most that of the initial labels, part by part.
+    """
+    unary, edges, weights = _validated_problem(unary, edges, weights)
+    n, n_labels = unary.shape
+    labels = _validated_labels(labels, n, n_labels).copy()
+    free = ~_validated_fixed(fixed, n)
+    _validate_max_cycles(max_cycles)
+    if n_labels == 1 or max_cycles == 0 or not free.any():
+        return labels
+    active = (edges[:, 0] != edges[:, 1]) & (weights > 0) & (free[edges[:, 0]] | free[edges[:, 1]])
     edges, weights = edges[active], weights[active]
+    i, j = edges[:, 0], edges[:, 1]
+    both = free[i] & free[j]
+    graph = sp.csr_matrix((np.ones(int(both.sum()), dtype=np.int8), (i[both], j[both])), shape=(n, n))
+    _, part = connected_components(graph, directed=False)
+    part = np.where(free, part, -1)
+    part_ids, part = np.unique(part, return_inverse=True)
+    if part_ids[0] == -1:
+        part -= 1  # fixed nodes -> -1, parts 0..p-1
+    n_parts = len(part_ids) - int(part_ids[0] == -1)
+    edge_part = np.where(free[i], part[i], part[j])
+
+    node_order = np.argsort(part, kind="stable")
+    node_bounds = np.searchsorted(part[node_order], np.arange(-1, n_parts + 1))[1:]
+    edge_order = np.argsort(edge_part, kind="stable")
+    edge_bounds = np.searchsorted(edge_part[edge_order], np.arange(n_parts + 1))
+    for p in range(n_parts):
+        members = node_order[node_bounds[p]:node_bounds[p + 1]]
+        part_edges = edge_order[edge_bounds[p]:edge_bounds[p + 1]]
+        pe = edges[part_edges]
+        outside = pe[~free[pe]]
+        nodes = np.concatenate([members, np.unique(outside)]) if len(outside) else members
+        present = np.unique(labels[nodes])
+        if len(present) < 2:
+            continue
+        local = np.full(n, -1, dtype=np.int64)  # only entries of ``nodes`` are read
+        local[nodes] = np.arange(len(nodes))
+        code = np.full(n_labels, -1, dtype=np.int64)
+        code[present] = np.arange(len(present))
+        sub_unary = unary[np.ix_(nodes, present)]
+        sub_edges, sub_weights = local[pe], weights[part_edges]
+        sub_labels = code[labels[nodes]]
+        sub_free = np.zeros(len(nodes), dtype=bool)
+        sub_free[:len(members)] = True
+        if len(present) == 2:
+            result = _binary_cut(sub_unary, sub_edges, sub_weights, sub_labels, sub_free)
+        else:
+            result = _expand(sub_unary, sub_edges, sub_weights, sub_labels, sub_free, max_cycles)
+        labels[members] = present[result[:len(members)]]
+    return labels
+
+
+def _binary_cut(unary, edges, weights, labels, free) -> np.ndarray:
+    """Exact two-label optimum over the free nodes (one cut), kept only if it lowers the energy."""
+    start_energy = _energy(labels, unary, edges, weights)
+    trial = labels.copy()
+    trial[free] = 1
+    proposal = _expansion_move(0, trial, unary, edges, weights, free)
+    if proposal is None:
+        proposal = trial
+    return proposal if _energy(proposal, unary, edges, weights) < start_energy else labels
+
+
+def _expand(unary, edges, weights, labels, free, max_cycles) -> np.ndarray:
+    """Expansion cycles on a validated problem (the loop of :func:`alpha_expansion`)."""
     energy = _energy(labels, unary, edges, weights)
     for _ in range(max_cycles):
         improved = False
-        for alpha in range(n_labels):
+        for alpha in range(unary.shape[1]):
             proposal = _expansion_move(alpha, labels, unary, edges, weights, free)
             if proposal is None:
                 continue
@@ -157,20 +253,24 @@ def _expansion_move(
     switch_cost += np.bincount(local[mover], w * (labels[other] != alpha), m)
 
     # Both ends movable: E(0,0) = A = w [l_i != l_j], E(0,1) = E(1,0) = w, E(1,1) = 0, written
-    # as A + (w - A) x_i - w x_j + (2w - A) (1 - x_i) x_j; the last term is the edge i -> j.
+    # symmetrically as A/2 (1 - x_i) + A/2 (1 - x_j) + (w - A/2) [x_i != x_j]: an edge of
+    # capacity w - A/2 each way. (Unlike a one-way edge with compensating terminal capacities,
+    # this adds nothing to the terminal edges, so the max-flow has far less flow to route.)
     both = movable_i & movable_j
     a, b, w = local[i[both]], local[j[both]], weights[both]
-    disagree = w * (labels[i[both]] != labels[j[both]])
-    switch_cost += np.bincount(a, w - disagree, m) - np.bincount(b, w, m)
-    pair_capacity = 2 * w - disagree
+    half_disagree = 0.5 * w * (labels[i[both]] != labels[j[both]])
+    keep_cost += np.bincount(a, half_disagree, m) + np.bincount(b, half_disagree, m)
+    pair_capacity = w - half_disagree
 
     switch_extra = switch_cost - keep_cost
     source, sink = m, m + 1
-    rows = np.concatenate([np.full(m, source), np.arange(m), a])
-    cols = np.concatenate([np.arange(m), np.full(m, sink), b])
-    data = np.concatenate([np.maximum(switch_extra, 0), np.maximum(-switch_extra, 0), pair_capacity])
+    rows = np.concatenate([np.full(m, source), np.arange(m), a, b])
+    cols = np.concatenate([np.arange(m), np.full(m, sink), b, a])
+    data = np.concatenate([np.maximum(switch_extra, 0), np.maximum(-switch_extra, 0), pair_capacity,
+                           pair_capacity])
     capacity = sp.coo_array((data, (rows, cols)), shape=(m + 2, m + 2)).tocsr()
-    max_degree = int(np.bincount(np.concatenate([a, b]), minlength=m).max()) + 2
+    # every neighbour contributes an edge each way
+    max_degree = 2 * int(np.bincount(np.concatenate([a, b]), minlength=m).max(initial=0)) + 2
     capacity = _integer_capacities(capacity, max_degree)
     if capacity.nnz == 0:
         return None

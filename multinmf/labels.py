@@ -26,7 +26,8 @@ def argmax_labels(memberships: np.ndarray) -> np.ndarray:
 def shared_edge_lengths(mesh: Mesh, graph: DualGraph) -> np.ndarray:
     """(e,) float64 length of the mesh edge shared by each dual-graph pair."""
     a, b = graph.edge_vertices.T
-    return np.linalg.norm(mesh.vertices[a] - mesh.vertices[b], axis=1)
+    d = mesh.vertices[a] - mesh.vertices[b]
+    return np.sqrt(np.einsum("ij,ij->i", d, d))
 
 
 def split_disconnected(labels: np.ndarray, graph: DualGraph) -> np.ndarray:
@@ -45,7 +46,7 @@ def split_disconnected(labels: np.ndarray, graph: DualGraph) -> np.ndarray:
     i, j = graph.pairs.T
     same = labels[i] == labels[j]
     m = len(labels)
-    adjacency = sp.coo_matrix((np.ones(int(same.sum())), (i[same], j[same])), shape=(m, m))
+    adjacency = sp.csr_matrix((np.ones(int(same.sum()), dtype=np.int8), (i[same], j[same])), shape=(m, m))
     _, regions = connected_components(adjacency, directed=False)
     return regions.astype(np.int64)
 
@@ -81,8 +82,7 @@ def merge_small_regions(
     (m,) int64 array
         Region labels (not renumbered; see :func:`number_by_area`).
     """
-    labels = np.unique(labels, return_inverse=True)[1].ravel()
-    n = int(labels.max()) + 1 if len(labels) else 0
+    labels, n = _dense(labels)
     region_area = np.bincount(labels, weights=areas, minlength=n)
     neighbours = _region_boundaries(labels, graph, edge_lengths, n)
     parent = np.arange(n)
@@ -159,13 +159,31 @@ def absorb_fragments(labels: np.ndarray, mesh: Mesh, graph: DualGraph, min_regio
 
 def number_by_area(labels: np.ndarray, areas: np.ndarray) -> np.ndarray:
     """Renumber labels ``0..r-1`` by decreasing total area (ties: lower old label first)."""
-    uniques, dense = np.unique(labels, return_inverse=True)
-    dense = dense.ravel()
-    region_area = np.bincount(dense, weights=areas, minlength=len(uniques))
-    order = np.lexsort((np.arange(len(uniques)), -region_area))
-    rank = np.empty(len(uniques), dtype=np.int64)
-    rank[order] = np.arange(len(uniques))
+    dense, n = _dense(labels)
+    region_area = np.bincount(dense, weights=areas, minlength=n)
+    order = np.lexsort((np.arange(n), -region_area))
+    rank = np.empty(n, dtype=np.int64)
+    rank[order] = np.arange(n)
     return rank[dense]
+
+
+def _dense(labels: np.ndarray) -> tuple[np.ndarray, int]:
+    """Labels renumbered ``0..n-1`` in increasing order of value (``np.unique``'s inverse), and n.
+
+    Non-negative labels below a few times their count (the usual case: region or factor ids)
+    are renumbered by counting, without sorting.
+    """
+    labels = np.asarray(labels)
+    if len(labels) == 0:
+        return np.zeros(0, dtype=np.int64), 0
+    low, high = int(labels.min()), int(labels.max())
+    if low >= 0 and high < 4 * len(labels) + 64:
+        present = np.zeros(high + 1, dtype=bool)
+        present[labels] = True
+        new_id = np.cumsum(present, dtype=np.int64) - 1
+        return new_id[labels], int(new_id[-1]) + 1
+    uniques, dense = np.unique(labels, return_inverse=True)
+    return dense.ravel().astype(np.int64), len(uniques)
 
 
 def finalize_labels(

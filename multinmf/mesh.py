@@ -860,22 +860,17 @@ def _read_trimesh(data: bytes, path: Path) -> tuple[np.ndarray, list]:
 
 
 def decimate(vertices: np.ndarray, faces: np.ndarray, target: int) -> tuple[np.ndarray, np.ndarray]:
-    """Compact ``faces`` and decimate them to about ``target`` faces.
+    """Compact ``faces`` and decimate them to about ``target`` faces with fast-simplification.
 
-    Quadric decimation (fast-simplification) alone is slow on large inputs (it sweeps every
-    triangle once per pass) and stalls far above the target on meshes with near-coincident
-    vertices: a collapse onto a point where a neighbour already sits makes a zero-normal
-    triangle, which its flip test rejects, and quadric decimation of a subdivided (piecewise
-    planar) mesh puts whole clusters of vertices on the same plane intersections. So:
-
-    1. edges shorter than ``_WELD_FRACTION`` of the mean edge length are collapsed and
-       degenerate or duplicate triangles dropped;
-    2. an input more than ``_CLUSTER_RATIO`` times the target is first reduced to about
-       ``_CLUSTER_FACES`` times the target by vertex clustering on a grid, in which a cell's
-       vertices merge only when they are connected inside the cell (so two sheets that pass
-       through one cell, e.g. the sides of a thin part, stay apart);
-    3. quadric decimation then makes the final mesh, in up to ``_QEM_PASSES`` passes (each
-       pass re-initialises the normals its flip test compares against).
+    Quadric decimation stalls far above the target on meshes with near-coincident vertices: a
+    collapse onto a point where a neighbour already sits makes a zero-normal triangle, which its
+    flip test rejects (quadric decimation of a subdivided, piecewise planar mesh, for instance,
+    stacks vertices on the intersections of the original planes). Its error thresholds are
+    absolute, so it also stalls on large coordinates. So, before decimating, edges shorter than
+    ``_WELD_FRACTION`` of the mean edge length are collapsed (degenerate and duplicate triangles
+    dropped) and large coordinates are scaled down to a box ``_MAX_EXTENT`` wide; decimation then runs in up to
+    ``_QEM_PASSES`` passes (each re-initialises the normals its flip test compares against),
+    welding again between passes, until the face count is within ``_TOLERANCE`` of the target.
 
     Parameters
     ----------
@@ -890,32 +885,34 @@ def decimate(vertices: np.ndarray, faces: np.ndarray, target: int) -> tuple[np.n
     -------
     V : (n', 3) float64 array
     F : (f', 3) int64 array
-        About ``target`` faces (at most ``_TOLERANCE * target`` unless the surface cannot be
-        simplified further without flipping triangles).
+        At most about ``_TOLERANCE * target`` faces, unless the surface cannot be simplified
+        further without turning triangles over.
     """
     faces = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
     faces = faces[(faces[:, 0] != faces[:, 1]) & (faces[:, 1] != faces[:, 2]) & (faces[:, 2] != faces[:, 0])]
     V, F = _compact(np.asarray(vertices, dtype=np.float64), faces)
-    if len(F) > target:
-        if len(F) > _CLUSTER_RATIO * target:
-            V, F = _cluster_vertices(V, F, _CLUSTER_FACES * target)
-        V, F = _weld_short_edges(V, F)
-        for _ in range(_QEM_PASSES):
-            if len(F) <= _TOLERANCE * target:
-                break
-            V_small, F_small = fast_simplification.simplify(V, F.astype(np.int32), target_count=target)
-            if len(F_small) == 0 or len(F_small) >= len(F):
-                break
-            V, F = _weld_short_edges(np.asarray(V_small, dtype=np.float64), np.asarray(F_small, dtype=np.int64))
-    return np.asarray(V, dtype=np.float64), np.asarray(F, dtype=np.int64)
+    if len(F) <= target:
+        return V, F
+    V, F = _weld_short_edges(V, F)
+    size = float(np.ptp(V, axis=0).max()) if len(V) else 0.0
+    origin, scale = (V.min(axis=0), size / _MAX_EXTENT) if size > _MAX_EXTENT else (np.zeros(3), 1.0)
+    if scale != 1.0:
+        V = (V - origin) / scale
+    for _ in range(_QEM_PASSES):
+        if len(F) <= _TOLERANCE * target:
+            break
+        V_small, F_small = fast_simplification.simplify(V, F.astype(np.int32), target_count=target)
+        if len(F_small) == 0 or len(F_small) >= len(F):
+            break
+        V, F = _weld_short_edges(np.asarray(V_small, dtype=np.float64), np.asarray(F_small, dtype=np.int64))
+    return (V * scale + origin if scale != 1.0 else V), F
 
 
 #: decimate: edges shorter than this fraction of the mean edge length are collapsed first.
 _WELD_FRACTION = 1e-2
-#: decimate: inputs over this many times the target are clustered on a grid first ...
-_CLUSTER_RATIO = 8
-#: ... down to about this many times the target.
-_CLUSTER_FACES = 4
+#: decimate: meshes wider than this are scaled down to it (fast-simplification's error thresholds
+#: are absolute: 1e-9 (iteration + 3)^7, so very large coordinates stop its collapses early).
+_MAX_EXTENT = 10.0
 #: decimate: at most this many quadric decimation passes ...
 _QEM_PASSES = 4
 #: ... stopping once the face count is within this factor of the target.
@@ -935,49 +932,12 @@ def _compact(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.nd
     return vertices[used], new_id[faces]
 
 
-def _merge_vertices(vertices: np.ndarray, faces: np.ndarray, group: np.ndarray,
-                    n_groups: int) -> tuple[np.ndarray, np.ndarray]:
-    """Merge every group of vertices into its mean; drop degenerate and duplicate triangles."""
-    count = np.bincount(group, minlength=n_groups)
-    V = np.stack([np.bincount(group, vertices[:, d], n_groups) for d in range(3)], axis=1)
-    V /= np.maximum(count, 1)[:, None]
-    F = group[faces]
-    F = F[(F[:, 0] != F[:, 1]) & (F[:, 1] != F[:, 2]) & (F[:, 2] != F[:, 0])]
-    # Triangles on the same three vertices: a pair of opposite orientations is a flat fin
-    # (a collapsed thin part) and both go; copies of one orientation are kept once.
-    order = np.argsort(F, axis=1)
-    key = np.take_along_axis(F, order, axis=1)
-    # orientation: +1 if the sorted order is a cyclic shift of the face's order, else -1
-    parity = np.where((order[:, 1] - order[:, 0]) % 3 == 1, 1, -1)
-    if n_groups < 2**21:
-        sort = np.argsort((key[:, 0] * n_groups + key[:, 1]) * n_groups + key[:, 2], kind="stable")
-    else:
-        sort = np.lexsort(key.T[::-1])
-    ordered = key[sort]
-    starts = np.ones(len(F), dtype=bool)
-    starts[1:] = np.any(ordered[1:] != ordered[:-1], axis=1)
-    group_of = np.cumsum(starts) - 1
-    net = np.bincount(group_of, weights=parity[sort])
-    # keep the first triangle of each group whose orientation has the majority
-    majority = np.sign(net)[group_of]
-    candidate = parity[sort] == majority
-    first_candidate = np.flatnonzero(candidate)
-    first_candidate = first_candidate[np.unique(group_of[first_candidate], return_index=True)[1]]
-    F = F[np.sort(sort[first_candidate])]
-    return _compact(V, F)
-
-
-def _vertex_components(n: int, a: np.ndarray, b: np.ndarray) -> tuple[int, np.ndarray]:
-    """Connected components of the graph on ``n`` vertices with edges ``(a, b)``."""
-    import scipy.sparse as sp
-    from scipy.sparse.csgraph import connected_components
-
-    graph = sp.csr_matrix((np.ones(len(a), dtype=np.int8), (a, b)), shape=(n, n))
-    return connected_components(graph, directed=False)
-
-
 def _weld_short_edges(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Collapse edges shorter than ``_WELD_FRACTION`` of the mean edge length."""
+    """Collapse edges shorter than ``_WELD_FRACTION`` of the mean edge length into their means.
+
+    Degenerate triangles are dropped; triangles left on the same three vertices are kept once,
+    except that a pair of opposite orientations (a flat fin) goes altogether.
+    """
     if len(faces) == 0:
         return vertices, faces
     a, b = faces.ravel(), faces[:, [1, 2, 0]].ravel()
@@ -986,29 +946,26 @@ def _weld_short_edges(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarr
     short = length < _WELD_FRACTION * length.mean()
     if not short.any():
         return vertices, faces
-    n_groups, group = _vertex_components(len(vertices), a[short], b[short])
-    return _merge_vertices(vertices, faces, group, n_groups)
+    import scipy.sparse as sp
+    from scipy.sparse.csgraph import connected_components
 
-
-def _cluster_vertices(vertices: np.ndarray, faces: np.ndarray, n_faces: int) -> tuple[np.ndarray, np.ndarray]:
-    """Vertex clustering on a grid sized for about ``n_faces`` faces.
-
-    A cell's vertices merge when they are connected by edges inside the cell; about three
-    faces per cell of area ``h^2`` come out (a surface crosses more cells than its area
-    suggests, and each cluster vertex has about two faces).
-    """
-    stride = max(1, len(faces) // 100_000)  # the area of a regular sample is plenty for a cell size
-    sample = faces[::stride]
-    a, b, c = (vertices[sample[:, i]] for i in range(3))
-    cross = np.cross(b - a, c - a)
-    area = 0.5 * np.sqrt(np.einsum("ij,ij->i", cross, cross)).sum() * (len(faces) / len(sample))
-    h = np.sqrt(3.0 * area / max(n_faces, 1))
-    if not h > 0:
-        return vertices, faces
-    cell = np.floor((vertices - vertices.min(axis=0)) / h).astype(np.int64)
-    dims = cell.max(axis=0) + 1
-    cell_id = (cell[:, 0] * dims[1] + cell[:, 1]) * dims[2] + cell[:, 2]
-    i, j = faces.ravel(), faces[:, [1, 2, 0]].ravel()
-    inside = cell_id[i] == cell_id[j]
-    n_groups, group = _vertex_components(len(vertices), i[inside], j[inside])
-    return _merge_vertices(vertices, faces, group, n_groups)
+    n = len(vertices)
+    graph = sp.csr_matrix((np.ones(int(short.sum()), dtype=np.int8), (a[short], b[short])), shape=(n, n))
+    n_groups, group = connected_components(graph, directed=False)
+    count = np.bincount(group, minlength=n_groups)
+    V = np.stack([np.bincount(group, vertices[:, k], n_groups) for k in range(3)], axis=1) / count[:, None]
+    F = group[faces]
+    F = F[(F[:, 0] != F[:, 1]) & (F[:, 1] != F[:, 2]) & (F[:, 2] != F[:, 0])]
+    order = np.argsort(F, axis=1)
+    key = np.take_along_axis(F, order, axis=1)
+    # +1 when the sorted corners are a rotation of the triangle's own order, -1 otherwise
+    parity = np.where((order[:, 1] - order[:, 0]) % 3 == 1, 1, -1)
+    sort = np.lexsort(key.T[::-1])
+    ordered = key[sort]
+    starts = np.ones(len(F), dtype=bool)
+    starts[1:] = np.any(ordered[1:] != ordered[:-1], axis=1)
+    same = np.cumsum(starts) - 1
+    net = np.bincount(same, weights=parity[sort])
+    candidate = np.flatnonzero(parity[sort] == np.sign(net)[same])  # majority orientation
+    first = candidate[np.unique(same[candidate], return_index=True)[1]]
+    return _compact(V, F[np.sort(sort[first])])

@@ -85,14 +85,14 @@ def build_proxy(mesh: Mesh, graph: DualGraph, target_faces: int, min_region_frac
         members = order[starts[c]:starts[c + 1]]
         V, F = decimate(mesh.vertices, mesh.welded_faces[members], max(MIN_COMPONENT_FACES, int(budget[c])))
         tree = cKDTree(V[F].mean(axis=1))
-        nearest[members] = n_faces + tree.query(mesh.face_centroids[members])[1]
+        nearest[members] = n_faces + tree.query(mesh.face_centroids[members], workers=-1)[1]
         vertices.append(V)
         faces.append(F + n_vertices)
         n_vertices, n_faces = n_vertices + len(V), n_faces + len(F)
     V, F = np.concatenate(vertices), np.concatenate(faces)
     left_out = ~kept[component]
     if left_out.any():
-        nearest[left_out] = cKDTree(V[F].mean(axis=1)).query(mesh.face_centroids[left_out])[1]
+        nearest[left_out] = cKDTree(V[F].mean(axis=1)).query(mesh.face_centroids[left_out], workers=-1)[1]
     proxy = Mesh(V, F, np.arange(len(F)), len(F), f"{mesh.name} (proxy)")
     return Proxy(proxy, nearest, _mean_edge_length(proxy), True)
 

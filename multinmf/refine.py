@@ -24,7 +24,7 @@ from scipy.spatial import cKDTree
 
 from .affinity import prepare_affinity
 from .graph import DualGraph
-from .graphcut import alpha_expansion
+from .graphcut import alpha_expansion_by_parts
 from .mesh import Mesh, decimate
 from .nmf import MEMBERSHIP_EPS, normalize_memberships, sparse_nmf
 
@@ -183,7 +183,9 @@ def smooth_boundaries(mesh: Mesh, graph: DualGraph, labels: np.ndarray, membersh
     start = labels[nodes].copy()
     inside = band[nodes]
     start[inside] = np.argmax(memberships[:, nodes[inside]], axis=0)
-    result = alpha_expansion(unary, local[pairs], weights, start, fixed=~inside)
+    # the band falls apart into one piece per boundary (usually between two labels): each is
+    # solved on its own with the labels present in it
+    result = alpha_expansion_by_parts(unary, local[pairs], weights, start, ~inside)
     out = labels.copy()
     out[nodes] = result
     return out
