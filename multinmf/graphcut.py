@@ -122,10 +122,10 @@ def alpha_expansion_by_parts(
 
     With ``fixed`` nodes held, the energy splits into one independent problem per connected
     component of the graph on the free nodes. Each part is solved with only the labels that
-    occur in it or on its fixed neighbours (a label that occurs nowhere near a part cannot
-    lower its energy unless its unary cost is the lowest somewhere, which the initial labels
-    rule out when they are the argmin of ``unary``); a part with two such labels gets one exact
-    binary cut instead of expansion cycles.
+    occur in it or on its fixed neighbours: other labels are not tried (when the initial labels
+    are the argmin of ``unary``, as in the boundary refinement, such a label is nowhere the
+    cheapest one). A part with two such labels gets one exact binary cut (its global optimum)
+    instead of expansion cycles.
 
     Parameters are those of :func:`alpha_expansion`; ``labels`` and ``fixed`` are required.
 

@@ -20,7 +20,8 @@ from .graph import DualGraph, dual_graph
 from .labels import absorb_fragments, argmax_labels, finalize_labels
 from .mesh import Mesh, decimate
 from .refine import refine_boundaries
-from .segment import Params, Segmentation, check_k, factorize, make_segmentation
+from .errors import ParameterError
+from .segment import AUTO_K, Params, Segmentation, factorize, make_segmentation, resolve_k
 
 #: A kept component is never decimated below this many faces.
 MIN_COMPONENT_FACES = 24
@@ -123,7 +124,9 @@ def segment_multires(mesh: Mesh, ks: list[int], params: Params) -> list[Segmenta
     with timer.stage("proxy"):
         proxy = build_proxy(mesh, graph, params.proxy_faces, params.min_region_fraction)
     for k in ks:
-        check_k(k, proxy.mesh.n_faces)
+        if k != AUTO_K and k > proxy.mesh.n_faces:
+            raise ParameterError(f"n_segments={k} exceeds the {proxy.mesh.n_faces} faces of the proxy; "
+                                 f"raise --proxy-faces")
     problem = prepare_affinity(proxy.mesh, **params.affinity_options(), max_memory=params.max_memory,
                                progress=params.progress)
     shared = {**timer.seconds, **{f"proxy_{name}": s for name, s in problem.timings.items()}}
@@ -133,6 +136,8 @@ def segment_multires(mesh: Mesh, ks: list[int], params: Params) -> list[Segmenta
 
 def _segment_k(mesh, graph, proxy, problem, k, params, shared_timings, info) -> Segmentation:
     timer = Timer()
+    with timer.stage("choose_k"):
+        k = resolve_k(problem, k)
     with timer.stage(params.method):
         factors = factorize(problem, k, params)
     with timer.stage("projection"):

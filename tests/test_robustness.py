@@ -288,7 +288,7 @@ BAD_INPUTS = [
     # parameters
     pytest.param(_good("-k", "321"), "n_segments=321 exceeds the number of faces", id="k-above-faces"),
     pytest.param(_good("-k", "200", "--proxy-faces", "50", "--resolution", "multires", name="big.off"),
-                 r"n_segments=200 exceeds the number of faces \(50\)", id="k-above-proxy-faces"),
+                 r"n_segments=200 exceeds the 50 faces of the proxy; raise --proxy-faces", id="k-above-proxy-faces"),
     pytest.param(_good("--delta", "2"), "delta must lie in", id="delta-above-one"),
     pytest.param(_good("--seed", "-1"), "seed must be an integer >= 0", id="negative-seed"),
     pytest.param(_good("--proxy-faces", "10"), "proxy_faces must be an integer >= 50", id="proxy-faces-too-small"),
