@@ -45,6 +45,25 @@ def code_digest(directory: Path) -> str:
     return digest.hexdigest()[:12]
 
 
+def cpu_ticks() -> dict[str, int] | None:
+    """Machine-wide CPU time (clock ticks) from /proc/stat: busy, idle, and stolen by the hypervisor."""
+    try:
+        fields = [int(v) for v in Path("/proc/stat").read_text().split("\n", 1)[0].split()[1:]]
+    except (OSError, ValueError):
+        return None
+    user, nice, system, idle, iowait, irq, softirq, steal = (fields + [0] * 8)[:8]
+    return {"busy": user + nice + system + irq + softirq, "idle": idle + iowait, "steal": steal}
+
+
+def cpu_share(before: dict | None, after: dict | None) -> dict[str, float] | None:
+    """Fractions of the machine's CPU time that were busy, idle and stolen between two readings."""
+    if before is None or after is None:
+        return None
+    delta = {key: after[key] - before[key] for key in before}
+    total = sum(delta.values()) or 1
+    return {key: value / total for key, value in delta.items()}
+
+
 def batch_args(pattern: str, out: Path, k: int, workers: int) -> list[str]:
     return ["batch", pattern, "--out", str(out), "-k", str(k), "--workers", str(workers), "--quiet"]
 
@@ -58,10 +77,11 @@ def run_once(pattern: str, k: int, workers: int) -> dict:
     add_batch_parser(parser.add_subparsers(dest="command", required=True))
     with tempfile.TemporaryDirectory(prefix="multinmf-batch-") as tmp:
         out = Path(tmp) / "out"
-        load_before = os.getloadavg()[0]
+        load_before, ticks_before = os.getloadavg()[0], cpu_ticks()
         start = time.perf_counter()
         code = run_batch(parser.parse_args(batch_args(pattern, out, k, workers)))
         wall = time.perf_counter() - start
+        share = cpu_share(ticks_before, cpu_ticks())
         manifest = json.loads((out / MANIFEST).read_text())
         labels = {Path(e["input"]).stem: read_seg(out / e["outputs"]["seg"]).tolist()
                   for e in manifest["meshes"] if e["status"] == "done"}
@@ -70,7 +90,8 @@ def run_once(pattern: str, k: int, workers: int) -> dict:
             "done": manifest["counts"]["done"], "failed": failed, "labels": labels,
             "task_seconds": sum(e["seconds"] or 0.0 for e in manifest["meshes"]),
             "task_cpu": sum(e["cpu_seconds"] or 0.0 for e in manifest["meshes"]),
-            "load": (load_before, os.getloadavg()[0]), "code_digest": code_digest(package_dir())}
+            "load": (load_before, os.getloadavg()[0]), "cpu_share": share,
+            "code_digest": code_digest(package_dir())}
 
 
 def median(values) -> float:
@@ -111,9 +132,11 @@ def main(argv: list[str] | None = None) -> int:
             common.log(f"run {repeat + 1}/{args.repeats}: {workers} worker(s) ...")
             result = run_once(pattern, args.k, workers)
             order.append(result)
+            share = result["cpu_share"] or {}
             common.log(f"  {result['wall']:.1f} s wall, {result['task_cpu']:.1f} s task CPU, "
                        f"{result['done']} done, {len(result['failed'])} failed, "
-                       f"load {result['load'][0]:.1f} -> {result['load'][1]:.1f}")
+                       f"load {result['load'][0]:.1f} -> {result['load'][1]:.1f}, "
+                       f"steal {100 * share.get('steal', float('nan')):.0f} %")
     runs = {w: [r for r in order if r["workers"] == w] for w in counts}
 
     reference = order[0]["labels"]
@@ -130,8 +153,12 @@ def main(argv: list[str] | None = None) -> int:
         rows.append([workers, len(rs), wall, median(r["timings"]["cluster_start"] for r in rs), run,
                      median(r["task_cpu"] for r in rs), median(r["task_cpu"] / r["timings"]["run"] for r in rs),
                      base_wall / wall, base_run / run])
+    def pct(r: dict, key: str):
+        return None if r["cpu_share"] is None else 100 * r["cpu_share"][key]
+
     per_run = [[i + 1, r["workers"], r["done"], len(r["failed"]), r["wall"], r["timings"]["run"],
                 r["task_seconds"], r["task_cpu"], f"{r['load'][0]:.1f} → {r['load'][1]:.1f}",
+                pct(r, "busy"), pct(r, "steal"), pct(r, "idle"),
                 f"{len(r['same'])}/{len(reference)}"] for i, r in enumerate(order)]
     failures = sorted({e["input"] + ": " + (e["error"] or e["status"]) for r in order for e in r["failed"]})
     digests = sorted({r["code_digest"] for r in order})
@@ -169,11 +196,14 @@ def main(argv: list[str] | None = None) -> int:
         "",
         common.markdown_table(
             ["run", "workers", "done", "failed", "wall s", "segmenting s", "Σ task wall s",
-             "Σ task CPU s", "load average before → after", "labels equal to run 1"],
-            per_run, digits=[0, 0, 0, 0, 1, 1, 1, 1, 0, 0]),
-        f"The machine has {os.cpu_count()} cores and is shared with other jobs; the one-minute load "
-        "average above the core count means other processes competed for the cores during that run, "
-        "which stretches wall times independently of the worker count.",
+             "Σ task CPU s", "load average before → after", "busy %", "stolen %", "idle %",
+             "labels equal to run 1"],
+            per_run, digits=[0, 0, 0, 0, 1, 1, 1, 1, 0, 0, 0, 0, 0]),
+        f"The machine is a VM with {os.cpu_count()} virtual cores, shared with other jobs. `busy`, "
+        "`stolen` and `idle` split the machine's CPU time during the run (all processes, from "
+        "`/proc/stat`): `stolen` is time the hypervisor gave to other guests while a virtual core "
+        "wanted to run; a load average above the core count means other processes of this machine "
+        "competed for the cores. Both stretch wall times whatever the worker count.",
         "",
     ]
     differing = [r for r in order if r["differ"]]

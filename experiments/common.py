@@ -243,10 +243,18 @@ class CodeSnapshot:
         commit = _git("rev-parse", "--short", "HEAD")
         return cls(commit.strip() if commit else None, dirty, _package_digests())
 
+    @property
+    def fingerprint(self) -> str:
+        """Short hash of the package source (equal fingerprints = identical ``multinmf/*.py``)."""
+        import hashlib
+
+        text = "".join(f"{name}:{digest};" for name, digest in sorted(self.digests.items()))
+        return hashlib.sha1(text.encode()).hexdigest()[:12]
+
     def describe(self) -> str:
-        text = f"Code: git {self.commit or 'unknown'}"
+        text = f"Code: git {self.commit or 'unknown'}, package fingerprint `{self.fingerprint}`"
         text += (f" plus uncommitted changes to {', '.join(f'`{d}`' for d in self.dirty)}."
-                 if self.dirty else " (package clean).")
+                 if self.dirty else " (no uncommitted package changes).")
         now = _package_digests()
         changed = sorted(n for n in set(now) | set(self.digests) if now.get(n) != self.digests.get(n))
         if changed:
@@ -299,3 +307,43 @@ def write_markdown(path: Path, text: str) -> Path:
     tmp.write_text(text)
     tmp.replace(path)
     return path
+
+
+class Checkpoint:
+    """Per-model results appended to a JSON-lines file as they are computed, so that an
+    interrupted run can resume (``--resume``): rows are reused only if they were computed with
+    the same package code (fingerprint) and the same experiment settings (``key``)."""
+
+    def __init__(self, path: Path, fingerprint: str, key: str) -> None:
+        self.path, self.fingerprint, self.key = Path(path), fingerprint, key
+
+    def load(self) -> dict[int, dict]:
+        import json
+
+        rows: dict[int, dict] = {}
+        if not self.path.is_file():
+            return rows
+        for line in self.path.read_text().splitlines():
+            try:
+                entry = json.loads(line)
+            except ValueError:
+                continue  # a line cut short by the interruption
+            if entry.get("fingerprint") == self.fingerprint and entry.get("key") == self.key:
+                rows[int(entry["row"]["id"])] = entry["row"]
+        return rows
+
+    def reset(self) -> None:
+        self.path.unlink(missing_ok=True)
+
+    def add(self, row: dict) -> None:
+        import json
+
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        with open(self.path, "a") as handle:
+            handle.write(json.dumps({"fingerprint": self.fingerprint, "key": self.key,
+                                     "row": row}) + "\n")
+            handle.flush()
+            os.fsync(handle.fileno())
+
+    def remove(self) -> None:
+        self.path.unlink(missing_ok=True)

@@ -66,7 +66,8 @@ def mean(rows: list[dict], key: str) -> float:
     return float(np.mean(values)) if values else float("nan")
 
 
-def report(rows: list[dict], elapsed: float, snapshot: "common.CodeSnapshot | None" = None) -> str:
+def report(rows: list[dict], elapsed: float, snapshot: "common.CodeSnapshot | None" = None,
+           resumed: int = 0) -> str:
     names = list(VARIANTS)
     header = ["category", "models"]
     for name in names:
@@ -107,7 +108,13 @@ def report(rows: list[dict], elapsed: float, snapshot: "common.CodeSnapshot | No
     text = [
         "# Boundary refinement on the Princeton Segmentation Benchmark\n",
         common.provenance(snapshot),
-        f"Wall time of the whole run: {elapsed / 60:.1f} min (BLAS limited to 1 thread).\n",
+        f"Wall time of the run: {elapsed / 60:.1f} min (BLAS limited to 1 thread); "
+        f"sum over models and variants of `segment()` time: "
+        f"{sum(r[f'{n}_s'] for r in rows for n in names) / 60:.1f} min wall, "
+        f"{sum(r[f'{n}_cpu'] for r in rows for n in names) / 60:.1f} min CPU."
+        + (f" {resumed} of {len(rows)} models were taken from the checkpoint of an interrupted "
+           "run of the same code and settings (`--resume`); the wall time covers only the rest."
+           if resumed else "") + "\n",
         "## Setup\n",
         f"{len(rows)} models. k = the most common segment count among each model's human "
         "segmentations (ties -> smaller). Default multiresolution parameters (proxy of about "
@@ -152,15 +159,28 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--models", help="comma-separated model ids (default: all of models.tsv)")
     parser.add_argument("--out", type=Path, default=common.RESULTS, help="results directory")
     parser.add_argument("--threads", type=int, default=1, help="BLAS threads (default 1)")
+    parser.add_argument("--resume", action="store_true",
+                        help="reuse the models of an interrupted run (same code and settings) "
+                        "from <out>/refinement.partial.jsonl")
     args = parser.parse_args(argv)
 
     models = common.list_models(common.parse_ids(args.models))
     common.limit_threads(args.threads)
     snapshot = common.CodeSnapshot.take()
+    checkpoint = common.Checkpoint(args.out / "refinement.partial.jsonl", snapshot.fingerprint,
+                                   key=f"seed={SEED};variants={sorted(VARIANTS.items())}")
+    done = checkpoint.load() if args.resume else {}
+    if not args.resume:
+        checkpoint.reset()
     clock = common.Stopwatch()
-    rows = []
+    rows, resumed = [], 0
     for i, model in enumerate(models, 1):
-        row = run_model(model)
+        if model.id in done:
+            row, resumed = done[model.id], resumed + 1
+            common.log(f"[{i}/{len(models)}] model {model.id}: from checkpoint")
+        else:
+            row = run_model(model)
+            checkpoint.add(row)
         rows.append(row)
         model.release()
         common.log(f"[{i}/{len(models)}] model {model.id} ({model.category}, {row['faces']} faces, "
@@ -169,7 +189,9 @@ def main(argv: list[str] | None = None) -> int:
                    f"{row['plain_s'] + row['graphcut_s'] + row['patch_nmf_s']:.1f} s; "
                    f"elapsed {clock() / 60:.1f} min")
     write_tsv(args.out / "refinement.tsv", rows)
-    path = common.write_markdown(args.out / "refinement.md", report(rows, clock(), snapshot))
+    path = common.write_markdown(args.out / "refinement.md",
+                                 report(rows, clock(), snapshot, resumed))
+    checkpoint.remove()
     common.log(f"wrote {path}")
     return 0
 

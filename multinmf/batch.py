@@ -82,12 +82,7 @@ def add_batch_parser(subparsers: Any) -> argparse.ArgumentParser:
                        help="number of segments")
     batch.add_argument("--workers", type=_positive_int, metavar="N",
                        help="worker processes of the local cluster (default: the CPU count)")
-    batch.add_argument("--scheduler", metavar="ADDRESS",
-                       help="use an existing Dask scheduler, e.g. tcp://host:8786 or tls://host:8786")
-    batch.add_argument("--tls-ca-file", type=Path, metavar="FILE", help="CA certificate (PEM) for --scheduler")
-    batch.add_argument("--tls-cert", type=Path, metavar="FILE", help="client certificate (PEM)")
-    batch.add_argument("--tls-key", type=Path, metavar="FILE",
-                       help="client private key (PEM; not needed if --tls-cert holds it)")
+    add_scheduler_arguments(batch, "use an existing Dask scheduler, e.g. tcp://host:8786 or tls://host:8786")
     batch.add_argument("--method", default="nmf", choices=["nmf", "spectral"],
                        help="sparse NMF, or the spectral-clustering baseline")
     batch.add_argument("--resolution", default="multires", choices=["multires", "full"],
@@ -104,6 +99,15 @@ def add_batch_parser(subparsers: Any) -> argparse.ArgumentParser:
     batch.add_argument("--quiet", action="store_true",
                        help="no progress or messages on stderr (failed meshes are still reported)")
     return batch
+
+
+def add_scheduler_arguments(parser: argparse.ArgumentParser, help_text: str) -> None:
+    """``--scheduler`` and its TLS options (shared by ``batch`` and ``segment``)."""
+    parser.add_argument("--scheduler", metavar="ADDRESS", help=help_text)
+    parser.add_argument("--tls-ca-file", type=Path, metavar="FILE", help="CA certificate (PEM) for --scheduler")
+    parser.add_argument("--tls-cert", type=Path, metavar="FILE", help="client certificate (PEM)")
+    parser.add_argument("--tls-key", type=Path, metavar="FILE",
+                        help="client private key (PEM; not needed if --tls-cert holds it)")
 
 
 def segment_params(args: argparse.Namespace) -> dict[str, Any]:
@@ -413,7 +417,8 @@ def dashboard_message(cluster) -> str:
     return f"dashboard: {cluster.dashboard_link}"
 
 
-def _security(args: argparse.Namespace):
+def cluster_security(args: argparse.Namespace):
+    """Dask ``Security`` from the TLS options of a parsed command line, or None without them."""
     tls = {"--tls-ca-file": args.tls_ca_file, "--tls-cert": args.tls_cert, "--tls-key": args.tls_key}
     given = {name: path for name, path in tls.items() if path is not None}
     if not given:
@@ -447,15 +452,55 @@ def _connect(args: argparse.Namespace, security, n_tasks: int, log: Callable[[st
         log(dashboard_message(cluster))
         return client, cluster, {"scheduler": cluster.scheduler_address, "local": True,
                                  "workers": n_workers, "dashboard": cluster.dashboard_link}
+    client = connect_scheduler(args.scheduler, security, log)
+    return client, None, {"scheduler": args.scheduler, "local": False, "workers": len(client.nthreads())}
+
+
+def connect_scheduler(address: str, security, log: Callable[[str], None]):
+    """A ``distributed.Client`` of the scheduler at ``address``; one-line error if unreachable."""
     try:
-        client = Client(args.scheduler, security=security) if security else Client(args.scheduler)
+        from distributed import Client
+    except ImportError:
+        raise MultinmfError("--scheduler needs Dask: pip install 'dask[distributed]'") from None
+    try:
+        client = Client(address, security=security) if security else Client(address)
     except (OSError, TimeoutError, ValueError) as err:
-        raise MultinmfError(f"{args.scheduler}: cannot connect to the Dask scheduler ({err})") from None
+        raise MultinmfError(f"{address}: cannot connect to the Dask scheduler ({err})") from None
     workers = client.nthreads()  # worker address -> threads
-    threads = sum(workers.values())
-    log(f"Dask scheduler {args.scheduler}: {len(workers)} worker(s), {threads} thread(s)"
+    log(f"Dask scheduler {address}: {len(workers)} worker(s), {sum(workers.values())} thread(s)"
         + ("" if workers else "; waiting for workers"))
-    return client, None, {"scheduler": args.scheduler, "local": False, "workers": len(workers)}
+    return client
+
+
+class ClusterMap:
+    """``map(function, problems)`` on a Dask cluster, for the refinement's patch problems.
+
+    The problems are sent in about ``chunks_per_thread`` chunks per worker thread (one patch is
+    often a few milliseconds of work, less than a task's overhead) and the results come back in
+    order, so the labels are those of the built-in ``map``.
+    """
+
+    def __init__(self, client, chunks_per_thread: int = 4) -> None:
+        self.client, self.chunks_per_thread = client, chunks_per_thread
+
+    def __call__(self, function: Callable, problems) -> Any:
+        problems = list(problems)
+        if not problems:
+            return
+        threads = max(1, sum(self.client.nthreads().values()))
+        n_chunks = min(len(problems), self.chunks_per_thread * threads)
+        bounds = [len(problems) * i // n_chunks for i in range(n_chunks + 1)]
+        futures = [self.client.submit(_solve_chunk, function, problems[a:b], pure=False)
+                   for a, b in zip(bounds[:-1], bounds[1:])]
+        for future in futures:
+            yield from future.result()
+
+
+def _solve_chunk(function: Callable, problems: list) -> list:
+    from threadpoolctl import threadpool_limits
+
+    with threadpool_limits(limits=1):  # one thread per worker, as for batch tasks
+        return [function(problem) for problem in problems]
 
 
 # ----------------------------------------------------------------------------- the command
@@ -468,7 +513,7 @@ def _now() -> str:
 def _entry(item: Item, out: Path, status: str, **fields: Any) -> dict[str, Any]:
     outputs = {kind: str(PurePosixPath(*path.relative_to(out).parts)) for kind, path in item.outputs(out).items()}
     entry = {"input": item.shown, "outputs": outputs, "status": status, "error": None, "seconds": None,
-             "cpu_seconds": None, "n_regions": None, "n_faces": None, "reused": False}
+             "cpu_seconds": None, "n_regions": None, "n_faces": None, "reused": False, "worker": None}
     entry.update(fields)
     return entry
 
@@ -499,7 +544,7 @@ def run_batch(args: argparse.Namespace) -> int:
     log = (lambda msg: None) if quiet else (lambda msg: print(msg, file=sys.stderr, flush=True))
     if args.scheduler is not None and args.workers is not None:
         raise ParameterError("--workers sizes the local cluster; with --scheduler the cluster has its own workers")
-    security = _security(args)
+    security = cluster_security(args)
     params = segment_params(args)
     try:
         import distributed  # noqa: F401
@@ -589,7 +634,8 @@ def _run_tasks(client, items: list[Item], todo: list[int], entries: list[dict], 
         if isinstance(result, BaseException):  # the worker died (KilledWorker), lost connection, ...
             reason = f"{type(result).__name__}: {str(result).strip() or '(no message)'}"
             result = {"status": "failed", "error": f"{item.shown}: task failed on the cluster ({reason})"}
-        fields = {key: result.get(key) for key in ("error", "seconds", "cpu_seconds", "n_regions", "n_faces")}
+        fields = {key: result.get(key) for key in ("error", "seconds", "cpu_seconds", "n_regions", "n_faces",
+                                                   "worker")}
         entries[index] = _entry(item, out, result["status"], **fields)
         if result["status"] != "done":
             bar.write(f"failed: {result['error']}", file=sys.stderr)

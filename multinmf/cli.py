@@ -14,7 +14,7 @@ from typing import Sequence
 
 from . import __version__
 from .errors import MultinmfError, ParameterError
-from .batch import add_batch_parser, run_batch
+from .batch import add_batch_parser, add_scheduler_arguments, run_batch
 from .evaluate import add_evaluate_parser, run_evaluate
 
 EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_INTERRUPTED = 0, 1, 2, 130
@@ -101,6 +101,8 @@ def build_parser() -> argparse.ArgumentParser:
                      help="refuse meshes with more faces, checked from the file header before the mesh "
                           "is read (default: --max-memory / 800 bytes, the peak memory per face measured "
                           "for load, decimation, dual graph and k-d tree; about 5.4 million faces at 4GiB)")
+    add_scheduler_arguments(seg, "multires: solve the refinement's patches on this Dask scheduler "
+                                 "(e.g. tcp://host:8786; same labels as the local run)")
     seg.add_argument("--quiet", action="store_true", help="no progress or messages on stderr")
 
     gen = commands.add_parser("generate", help="write a synthetic mesh with its ground-truth parts")
@@ -151,6 +153,7 @@ def run_segment(args: argparse.Namespace) -> int:
 
     from . import io
     from .affinity import check_memory, parse_bytes
+    from .batch import ClusterMap, cluster_security, connect_scheduler
     from .mesh import declared_face_count, default_max_faces, load_mesh
     from .segment import Params, segment_many
 
@@ -168,8 +171,13 @@ def run_segment(args: argparse.Namespace) -> int:
                   sparsity=args.sparsity, mu=args.mu, proxy_faces=args.proxy_faces,
                   refine=args.refine, patch_nmf=args.patch_nmf, smoothing=args.smoothing, patch_faces=args.patch_faces,
                   seed=args.seed, max_memory=args.max_memory, progress=not args.quiet)
+    client = None
     try:
         Params(**params)  # refuse bad parameters before reading the mesh
+        security = cluster_security(args)
+        if args.scheduler is not None and args.resolution == "full":
+            raise ParameterError("--scheduler runs the multires refinement's patches; "
+                                 "--resolution full has none")
         max_faces = args.max_faces or default_max_faces(parse_bytes(args.max_memory))
         if args.resolution == "full":  # the dense matrix is the binding limit: refuse from the header
             declared = declared_face_count(args.input)
@@ -179,12 +187,19 @@ def run_segment(args: argparse.Namespace) -> int:
         mesh = load_mesh(args.input, max_faces=max_faces)
         load_seconds = time.perf_counter() - start
         log(f"{args.input}: {mesh.n_source_faces} faces ({mesh.n_faces} triangles)")
+        map_patches = map
+        if args.scheduler is not None:
+            client = connect_scheduler(args.scheduler, security, log)
+            map_patches = ClusterMap(client)
         with threadpool_limits(limits=args.threads):
-            results = segment_many(mesh, None, ks, **params)
+            results = segment_many(mesh, None, ks, map_patches=map_patches, **params)
     except MultinmfError as err:  # every message names the input file
-        if str(args.input) in str(err):
+        if str(args.input) in str(err) or (args.scheduler and str(err).startswith(args.scheduler)):
             raise
         raise type(err)(f"{args.input}: {err}") from None
+    finally:
+        if client is not None:
+            client.close()
     run_info = {"input": str(args.input), "input_sha256": _sha256(args.input),
                 "threads": args.threads, "max_faces": max_faces}
     with io.staged_outputs():  # every output file appears, or none does

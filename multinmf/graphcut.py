@@ -22,6 +22,9 @@ expansion cycles over the whole band and over every label.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+from typing import Callable, Iterator
+
 import numpy as np
 import scipy.sparse as sp
 from numpy.typing import ArrayLike
@@ -117,6 +120,7 @@ def alpha_expansion_by_parts(
     fixed: ArrayLike,
     *,
     max_cycles: int = 5,
+    map_parts: Callable = map,
 ) -> np.ndarray:
     """:func:`alpha_expansion` run separately on every connected part of the free nodes.
 
@@ -128,6 +132,9 @@ def alpha_expansion_by_parts(
     instead of expansion cycles.
 
     Parameters are those of :func:`alpha_expansion`; ``labels`` and ``fixed`` are required.
+    ``map_parts`` is a ``map``-like function applied to :func:`solve_part` and the list of
+    :class:`PartProblem` (e.g. one that runs them on a Dask cluster); it must return the
+    results in order.
 
     Returns
     -------
@@ -141,6 +148,56 @@ def alpha_expansion_by_parts(
     _validate_max_cycles(max_cycles)
     if n_labels == 1 or max_cycles == 0 or not free.any():
         return labels
+    parts = list(_parts(unary, edges, weights, labels, free, max_cycles))
+    problems = [problem for _, problem in parts]
+    for (nodes, problem), result in zip(parts, map_parts(solve_part, problems)):
+        labels[nodes] = problem.present[result]
+    return labels
+
+
+@dataclass(frozen=True, eq=False)
+class PartProblem:
+    """One connected part of a graph cut with fixed nodes, self-contained (solvable anywhere).
+
+    Attributes
+    ----------
+    unary : (q, r) float64 array
+        Costs of the part's q nodes (free nodes first, then their fixed neighbours) for its r
+        labels.
+    edges : (e, 2) int64 array
+        Local node ids.
+    weights : (e,) float64 array
+    labels : (q,) int64 array
+        Initial local labels (``0..r-1``).
+    n_free : int
+        The first ``n_free`` nodes are free.
+    present : (r,) int64 array
+        Global label of every local label.
+    max_cycles : int
+    """
+
+    unary: np.ndarray
+    edges: np.ndarray
+    weights: np.ndarray
+    labels: np.ndarray
+    n_free: int
+    present: np.ndarray
+    max_cycles: int
+
+
+def solve_part(part: PartProblem) -> np.ndarray:
+    """Local labels (``0..r-1``) of the part's free nodes after the graph cut."""
+    free = np.arange(len(part.labels)) < part.n_free
+    if len(part.present) == 2:
+        result = _binary_cut(part.unary, part.edges, part.weights, part.labels, free)
+    else:
+        result = _expand(part.unary, part.edges, part.weights, part.labels, free, part.max_cycles)
+    return result[:part.n_free]
+
+
+def _parts(unary, edges, weights, labels, free, max_cycles) -> Iterator[tuple[np.ndarray, PartProblem]]:
+    """Yield ``(free node ids, PartProblem)`` for every connected part with two labels or more."""
+    n, n_labels = unary.shape
     active = (edges[:, 0] != edges[:, 1]) & (weights > 0) & (free[edges[:, 0]] | free[edges[:, 1]])
     edges, weights = edges[active], weights[active]
     i, j = edges[:, 0], edges[:, 1]
@@ -158,6 +215,8 @@ def alpha_expansion_by_parts(
     node_bounds = np.searchsorted(part[node_order], np.arange(-1, n_parts + 1))[1:]
     edge_order = np.argsort(edge_part, kind="stable")
     edge_bounds = np.searchsorted(edge_part[edge_order], np.arange(n_parts + 1))
+    local = np.full(n, -1, dtype=np.int64)  # only entries of the current part's nodes are read
+    code = np.full(n_labels, -1, dtype=np.int64)
     for p in range(n_parts):
         members = node_order[node_bounds[p]:node_bounds[p + 1]]
         part_edges = edge_order[edge_bounds[p]:edge_bounds[p + 1]]
@@ -167,21 +226,10 @@ def alpha_expansion_by_parts(
         present = np.unique(labels[nodes])
         if len(present) < 2:
             continue
-        local = np.full(n, -1, dtype=np.int64)  # only entries of ``nodes`` are read
         local[nodes] = np.arange(len(nodes))
-        code = np.full(n_labels, -1, dtype=np.int64)
         code[present] = np.arange(len(present))
-        sub_unary = unary[np.ix_(nodes, present)]
-        sub_edges, sub_weights = local[pe], weights[part_edges]
-        sub_labels = code[labels[nodes]]
-        sub_free = np.zeros(len(nodes), dtype=bool)
-        sub_free[:len(members)] = True
-        if len(present) == 2:
-            result = _binary_cut(sub_unary, sub_edges, sub_weights, sub_labels, sub_free)
-        else:
-            result = _expand(sub_unary, sub_edges, sub_weights, sub_labels, sub_free, max_cycles)
-        labels[members] = present[result[:len(members)]]
-    return labels
+        yield members, PartProblem(unary[np.ix_(nodes, present)], local[pe], weights[part_edges],
+                                   code[labels[nodes]], len(members), present, max_cycles)
 
 
 def _binary_cut(unary, edges, weights, labels, free) -> np.ndarray:

@@ -11,6 +11,7 @@ resolution is linear in the face count.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Callable
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -104,7 +105,7 @@ def _mean_edge_length(mesh: Mesh) -> float:
     return float(lengths.mean())
 
 
-def segment_multires(mesh: Mesh, ks: list[int], params: Params) -> list[Segmentation]:
+def segment_multires(mesh: Mesh, ks: list[int], params: Params, map_patches: Callable = map) -> list[Segmentation]:
     """Segment ``mesh`` once per k through a shared proxy and affinity.
 
     Parameters
@@ -113,6 +114,8 @@ def segment_multires(mesh: Mesh, ks: list[int], params: Params) -> list[Segmenta
     ks : list of int
         Values of k; each must not exceed the proxy's face count.
     params : Params
+    map_patches : callable
+        ``map``-like engine for the refinement's patch problems (see :func:`refine_boundaries`).
 
     Returns
     -------
@@ -131,10 +134,10 @@ def segment_multires(mesh: Mesh, ks: list[int], params: Params) -> list[Segmenta
                                progress=params.progress)
     shared = {**timer.seconds, **{f"proxy_{name}": s for name, s in problem.timings.items()}}
     info = {"proxy_faces": proxy.mesh.n_faces, "proxy_edge_length": proxy.edge_length}
-    return [_segment_k(mesh, graph, proxy, problem, k, params, shared, info) for k in ks]
+    return [_segment_k(mesh, graph, proxy, problem, k, params, shared, info, map_patches) for k in ks]
 
 
-def _segment_k(mesh, graph, proxy, problem, k, params, shared_timings, info) -> Segmentation:
+def _segment_k(mesh, graph, proxy, problem, k, params, shared_timings, info, map_patches) -> Segmentation:
     timer = Timer()
     with timer.stage("choose_k"):
         k = resolve_k(problem, k)
@@ -148,7 +151,8 @@ def _segment_k(mesh, graph, proxy, problem, k, params, shared_timings, info) -> 
     band_faces = 0
     if params.refine and k > 1:
         with timer.stage("refine"):
-            labels, memberships, band_faces = refine_boundaries(mesh, graph, labels, memberships, proxy.edge_length, params)
+            labels, memberships, band_faces = refine_boundaries(mesh, graph, labels, memberships, proxy.edge_length,
+                                                                params, map_patches)
     with timer.stage("labels"):
         labels = finalize_labels(labels, mesh, graph, split=params.split_regions,
                                  min_region_fraction=params.min_region_fraction)

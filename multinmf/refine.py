@@ -158,13 +158,15 @@ def boundary_weights(mesh: Mesh, graph: DualGraph, pairs: np.ndarray, edge_verti
 
 
 def smooth_boundaries(mesh: Mesh, graph: DualGraph, labels: np.ndarray, memberships: np.ndarray,
-                      band: np.ndarray, scale: float, smoothing: float, eta: float) -> np.ndarray:
+                      band: np.ndarray, scale: float, smoothing: float, eta: float,
+                      map_patches: Callable = map) -> np.ndarray:
     """α-expansion over the band with the band's outer ring fixed.
 
     Data cost of face f taking label l: ``-log(max(memberships[l, f], eps)) * area_f / scale^2``;
     smoothness: ``smoothing`` times :func:`boundary_weights` for neighbours with different labels.
     Both are per unit of surface at the proxy's scale, so the balance does not depend on the
-    full mesh's density.
+    full mesh's density. The band's connected parts are independent cuts, solved through
+    ``map_patches`` (see :func:`refine_boundaries`).
 
     Returns
     -------
@@ -185,7 +187,7 @@ def smooth_boundaries(mesh: Mesh, graph: DualGraph, labels: np.ndarray, membersh
     start[inside] = np.argmax(memberships[:, nodes[inside]], axis=0)
     # the band falls apart into one piece per boundary (usually between two labels): each is
     # solved on its own with the labels present in it
-    result = alpha_expansion_by_parts(unary, local[pairs], weights, start, ~inside)
+    result = alpha_expansion_by_parts(unary, local[pairs], weights, start, ~inside, map_parts=map_patches)
     out = labels.copy()
     out[nodes] = result
     return out
@@ -232,7 +234,10 @@ def refine_boundaries(mesh: Mesh, graph: DualGraph, labels: np.ndarray, membersh
         ``band_width`` (in units of ``scale``), ``patch_faces``, ``smoothing`` and the affinity and
         NMF options.
     map_patches : callable
-        ``map``-like function used to solve the patch problems (e.g. a Dask client's).
+        ``map(function, problems)``-like: returns the results in order. Solves the patch-local
+        NMF problems and the band's graph-cut parts; every problem is a pure function of its
+        inputs, so any engine (e.g. :class:`multinmf.batch.ClusterMap` on Dask) gives the same
+        labels as the default ``map``.
 
     Returns
     -------
@@ -244,10 +249,28 @@ def refine_boundaries(mesh: Mesh, graph: DualGraph, labels: np.ndarray, membersh
     if not band.any():
         return labels, memberships, 0
     if params.patch_nmf:
-        memberships = _patch_nmf(mesh, graph, labels, memberships, band, scale, params, map_patches)
+        patch_map = _with_progress(map_patches, "patch NMF", params.progress)
+        memberships = _patch_nmf(mesh, graph, labels, memberships, band, scale, params, patch_map)
     if params.smoothing > 0:
-        labels = smooth_boundaries(mesh, graph, labels, memberships, band, scale, params.smoothing, params.eta)
+        cut_map = _with_progress(map_patches, "graph cut", params.progress)
+        labels = smooth_boundaries(mesh, graph, labels, memberships, band, scale, params.smoothing, params.eta,
+                                   cut_map)
     else:
         labels = labels.copy()
         labels[band] = np.argmax(memberships[:, band], axis=0)
     return labels, memberships, int(band.sum())
+
+
+def _with_progress(map_patches: Callable, desc: str, enabled: bool) -> Callable:
+    """``map_patches`` with a progress bar over the problems on stderr."""
+    if not enabled:
+        return map_patches
+
+    def mapped(function, problems):
+        from tqdm.auto import tqdm
+
+        problems = list(problems)
+        yield from tqdm(map_patches(function, problems), total=len(problems), desc=desc,
+                        unit="patch", leave=False)
+
+    return mapped

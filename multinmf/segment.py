@@ -12,7 +12,7 @@ from __future__ import annotations
 import dataclasses
 import numbers
 from dataclasses import dataclass, field
-from typing import Any, Sequence
+from typing import Any, Callable, Sequence
 
 import numpy as np
 
@@ -181,8 +181,8 @@ class Segmentation:
         }
 
 
-def segment_many(mesh_or_vertices: Any, F: Any = None, n_segments: Sequence[int] = (5,),
-                 **params: Any) -> list[Segmentation]:
+def segment_many(mesh_or_vertices: Any, F: Any = None, n_segments: Sequence[int] = (5,), *,
+                 map_patches: Callable = map, **params: Any) -> list[Segmentation]:
     """Segment one mesh for several k, computing distances and affinity only once.
 
     Parameters
@@ -192,6 +192,9 @@ def segment_many(mesh_or_vertices: Any, F: Any = None, n_segments: Sequence[int]
         Faces, when vertices are given as an array.
     n_segments : sequence of int or "auto"
         The values of k (``"auto"``: the largest eigengap of the normalised affinity, k ≤ 12).
+    map_patches : callable, default ``map``
+        Multires only: how the refinement's independent patch problems are solved, e.g.
+        :class:`multinmf.batch.ClusterMap` to run them on a Dask cluster (same labels).
     **params
         Any parameter of :class:`NMFSegmenter`.
 
@@ -206,7 +209,7 @@ def segment_many(mesh_or_vertices: Any, F: Any = None, n_segments: Sequence[int]
     if options.resolution == "multires":
         from .multires import segment_multires
 
-        return segment_multires(mesh, ks, options)
+        return segment_multires(mesh, ks, options, map_patches=map_patches)
     problem = prepare_affinity(mesh, **options.affinity_options(), max_memory=options.max_memory,
                                progress=options.progress)
     return [_segment_full(problem, k, options) for k in ks]

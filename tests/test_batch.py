@@ -120,7 +120,7 @@ def test_hostile_names_stay_inside_out(first_run, corpus):
         assert path.resolve().is_relative_to(out.resolve())
     # nothing was written beside the inputs
     assert sorted(p.name for p in corpus.iterdir()) == ["meshes", "work", "x.off"]
-    assert sorted(p.name for p in (corpus / "work").iterdir()) == ["out"]
+    assert all(p.name.startswith("out") for p in (corpus / "work").iterdir())  # out, out_rerun, ...
     # same base name in two folders: two different results
     a, b = io.read_seg(out / "meshes/a/table.seg"), io.read_seg(out / "meshes/b/table.seg")
     assert len(a) != len(b) or not np.array_equal(a, b)
@@ -136,6 +136,8 @@ def test_collect_inputs_names(tmp_path, monkeypatch):
     names = {item.shown: item.relative.as_posix() for item in items}
     assert names == {"X.obj": "d/X", "x.off": "d/x_off", "x.ply": "d/x_ply", "manifest.off": "d/manifest",
                      "sub/deep.stl": "d/sub/deep", "../g/one.off": "g/one", "../g/two.off": "g/two"}
+    # earlier outputs under --out are not inputs, for globs as for directories
+    assert [i.shown for i in collect_inputs(["**/*.ply"], out=Path("out"))] == ["x.ply"]
     # a lone file: the output is OUT/<stem>; OUT/manifest.json is never a mesh's output
     assert [i.relative.as_posix() for i in collect_inputs(["manifest.off"])] == ["manifest_off"]
     assert [i.relative.as_posix() for i in collect_inputs(["../g/one.off"])] == ["one"]
@@ -176,6 +178,7 @@ def test_completed_record_checks(first_run, corpus):
     assert completed_record(source, outputs, K + 1, params) is None
     assert completed_record(source, outputs, K, {**params, "seed": 1}) is None
     assert completed_record(source, {**outputs, "seg": out / "nowhere.seg"}, K, params) is None
+    assert completed_record(corpus / "x.off", outputs, K, params) is None  # another (or a changed) input
 
 
 @pytest.fixture(scope="module")
@@ -279,3 +282,36 @@ def test_tls_scheduler(first_run, corpus, tmp_path):
                            cluster.scheduler_address, "--tls-ca-file", ca, "--tls-cert", cert, "--tls-key", key])
     assert code == 0, err
     assert np.array_equal(io.read_seg(out / "x.seg"), io.read_seg(first_run[0] / "x.seg"))
+
+
+def test_segment_patches_on_scheduler_give_identical_labels(own_cluster, tmp_path):
+    """``segment --scheduler``: the refinement's patch NMF and graph-cut parts run on the cluster."""
+    from distributed import get_task_stream
+
+    from multinmf.cli import main
+
+    cluster, client = own_cluster
+    mesh = tmp_path / "starfish.off"
+    write_mesh(mesh, "starfish", 6000)
+    common = ["segment", str(mesh), "-k", "6", "--proxy-faces", "800", "--patch-nmf", "--quiet"]
+    assert main([*common, "-o", str(tmp_path / "local.ply"), "--seg", str(tmp_path / "local.seg")]) == 0
+    with get_task_stream(client) as stream:  # records every task the cluster runs meanwhile
+        assert main([*common, "-o", str(tmp_path / "remote.ply"), "--seg", str(tmp_path / "remote.seg"),
+                     "--scheduler", cluster.scheduler_address]) == 0
+    local, remote = io.read_seg(tmp_path / "local.seg"), io.read_seg(tmp_path / "remote.seg")
+    assert len(np.unique(local)) >= 6 and np.array_equal(local, remote)
+    ran = {task["key"].split("-")[0] for task in stream.data}
+    assert ran == {"_solve_chunk"}  # the patches ran on the cluster's workers
+
+
+def test_segment_scheduler_errors(tmp_path, capsys):
+    from multinmf.cli import main
+
+    mesh = tmp_path / "table.off"
+    write_mesh(mesh, "table", 500)
+    out = tmp_path / "out.ply"
+    assert main(["segment", str(mesh), "-k", "3", "-o", str(out), "--scheduler", "tcp://127.0.0.1:1",
+                 "--resolution", "full"]) == 2
+    assert "--resolution full" in capsys.readouterr().err and not out.exists()
+    assert main(["segment", str(mesh), "-k", "3", "-o", str(out), "--tls-ca-file", "ca.pem"]) == 2
+    assert "need --scheduler" in capsys.readouterr().err and not out.exists()
