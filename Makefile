@@ -44,6 +44,7 @@ bench: install
 evaluate: install
 	$(BIN)/multinmf evaluate --psb $(MULTINMF_DATA)/psb --method nmf --out experiments/results/evaluate_nmf
 	$(BIN)/multinmf evaluate --psb $(MULTINMF_DATA)/psb --method spectral --out experiments/results/evaluate_spectral
+	$(BIN)/multinmf evaluate --psb $(MULTINMF_DATA)/psb --method nmf -k auto --out experiments/results/evaluate_nmf_auto
 
 experiments: install
 	$(BIN)/python experiments/multires_agreement.py
@@ -53,6 +54,8 @@ experiments: install
 	$(BIN)/python experiments/hierarchy.py
 	$(BIN)/python experiments/solvers.py
 	$(BIN)/python experiments/figures.py
+	$(BIN)/python experiments/ablation.py
+	$(BIN)/python experiments/batch_benchmark.py --repeats 2
 
 clean:
 	rm -rf $(OUT) .pytest_cache

@@ -94,6 +94,10 @@ def build_parser() -> argparse.ArgumentParser:
                      help="graph-cut boundary smoothness λ (default 1.0)")
     seg.add_argument("--patch-faces", type=_positive_int, default=600,
                      help="largest patch problem of the refinement (default 600)")
+    seg.add_argument("--init", default="nndsvd", choices=["nndsvd", "random", "kmeans"],
+                     help="NMF starting point (default nndsvd)")
+    seg.add_argument("--n-init", type=_positive_int, default=1,
+                     help="NMF runs, keeping the lowest objective (default 1)")
     seg.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     seg.add_argument("--threads", type=_positive_int, help="cap BLAS threads")
     seg.add_argument("--max-memory", default="4GiB", help="memory budget (default 4GiB)")
@@ -168,7 +172,8 @@ def run_segment(args: argparse.Namespace) -> int:
     log = (lambda msg: None) if args.quiet else (lambda msg: print(msg, file=sys.stderr))
     params = dict(method=args.method, resolution=args.resolution, solver=args.solver,
                   affinity=args.affinity, sigma=args.sigma, delta=args.delta, eta=args.eta,
-                  sparsity=args.sparsity, mu=args.mu, proxy_faces=args.proxy_faces,
+                  sparsity=args.sparsity, mu=args.mu, init=args.init, n_init=args.n_init,
+                  proxy_faces=args.proxy_faces,
                   refine=args.refine, patch_nmf=args.patch_nmf, smoothing=args.smoothing, patch_faces=args.patch_faces,
                   seed=args.seed, max_memory=args.max_memory, progress=not args.quiet)
     client = None

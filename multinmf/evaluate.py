@@ -115,7 +115,8 @@ def evaluate_model(model: Model, run: SegmentFn) -> dict[str, Any]:
     Returns
     -------
     dict
-        ``id``, ``category``, ``faces``, ``k`` (the values run), the metrics, ``seconds``.
+        ``id``, ``category``, ``faces``, ``k`` (the values run), ``human_k`` (the range of the
+        human segment counts, ``"min-max"``), the metrics, ``seconds``.
     """
     mesh = load_mesh(model.mesh_path)
     humans = [read_seg(path) for path in model.seg_paths]
@@ -131,7 +132,8 @@ def evaluate_model(model: Model, run: SegmentFn) -> dict[str, Any]:
         scores.append(compare(mesh.vertices, mesh.faces, _source_labels(mesh, labels, path),
                               _source_labels(mesh, human, path)))
     return {"id": model.id, "category": model.category, "faces": mesh.n_source_faces,
-            "k": ",".join(str(k) for k in results), **mean_scores(scores), "seconds": seconds}
+            "k": ",".join(str(k) for k in results), "human_k": f"{min(counts)}-{max(counts)}",
+            **mean_scores(scores), "seconds": seconds}
 
 
 def segmenter(k_mode: str, **params: Any) -> SegmentFn:
@@ -165,8 +167,13 @@ def human_table(models: list[Model], cache_dir: Path) -> dict[str, dict[str, flo
     return out
 
 
-def summarise(rows: list[dict[str, Any]], human: dict[str, dict[str, float | None]], title: str) -> str:
-    """Markdown summary: overall and per-category means of the method and of the humans."""
+def summarise(rows: list[dict[str, Any]], human: dict[str, dict[str, float | None]], title: str,
+              chosen_k: bool = False) -> str:
+    """Markdown summary: overall and per-category means of the method and of the humans.
+
+    With ``chosen_k`` (``-k auto``) it also counts the models whose chosen k lies within the
+    range of their human segment counts.
+    """
     done = [r for r in rows if "error" not in r]
     lines = [f"# {title}", "", f"{len(done)} of {len(rows)} models segmented.", "",
              "| category | models | " + " | ".join(HEADERS[m] for m in METRICS) + " | human RI | seconds |",
@@ -183,10 +190,19 @@ def summarise(rows: list[dict[str, Any]], human: dict[str, dict[str, float | Non
         lines.append(f"| {name} | {len(group)} | {cells} | {_fmt(human_ri)} | {seconds:.1f} |")
     human_all = mean_scores([human[r["id"]] for r in done]) if done else {m: None for m in METRICS}
     lines.append("| Human (leave-one-out) | " + f"{len(done)} | " + " | ".join(_fmt(human_all[m]) for m in METRICS) + " | | |")
+    if chosen_k and done:
+        inside = sum(_k_in_range(r) for r in done)
+        lines += ["", f"Chosen k within the range of the model's human segment counts: {inside} of "
+                  f"{len(done)} models ({100 * inside / len(done):.0f} %)."]
     failed = [r for r in rows if "error" in r]
     if failed:
         lines += ["", "Failed models:", ""] + [f"- {r['id']}: {r['error']}" for r in failed]
     return "\n".join(lines) + "\n"
+
+
+def _k_in_range(row: dict[str, Any]) -> bool:
+    low, high = (int(v) for v in row["human_k"].split("-"))
+    return low <= int(row["k"]) <= high
 
 
 def _fmt(value: float | None) -> str:
@@ -194,7 +210,7 @@ def _fmt(value: float | None) -> str:
 
 
 def write_per_model(path: Path, rows: list[dict[str, Any]]) -> None:
-    columns = ["id", "category", "faces", "k", *METRICS, "seconds", "error"]
+    columns = ["id", "category", "faces", "k", "human_k", *METRICS, "seconds", "error"]
     with atomic_open(path) as handle:
         handle.write("\t".join(columns) + "\n")
         for row in rows:
@@ -231,7 +247,7 @@ def run_evaluate(args: argparse.Namespace) -> int:
     cache = Path(os.environ.get("MULTINMF_CACHE", Path.home() / ".cache" / "multinmf"))
     human = human_table(models, cache)
     title = f"{args.method}, {args.resolution}, k = {args.k}, seed {args.seed}"
-    summary = summarise(rows, human, title)
+    summary = summarise(rows, human, title, chosen_k=args.k == "auto")
     write_per_model(args.out / "per_model.tsv", rows)
     with atomic_open(args.out / "summary.md") as handle:
         handle.write(summary)

@@ -82,7 +82,7 @@ DEFAULT_RHO: float = 1e-3
 MEMBERSHIP_EPS: float = 1e-6
 
 SOLVERS = ("hals", "anls")
-INITS = ("nndsvd", "random")
+INITS = ("nndsvd", "random", "kmeans")
 # HALS inner sweeps per product ("accelerated HALS"): at most this many ...
 _HALS_MAX_INNER = 10
 # ... and stop once ||dX||^2 of a sweep <= _HALS_INNER_EPS * ||dX||^2 of the first.
@@ -621,6 +621,50 @@ def _init_random(n, m, k, mean_S, rng) -> tuple[np.ndarray, np.ndarray]:
     return W, H
 
 
+def _init_kmeans(op: _ImplicitS, k: int, mean_S: float, rng, n_iter: int = 10) -> tuple[np.ndarray, np.ndarray]:
+    """k-means of the rows of ``S`` (k-means++ seeding from ``rng``, then Lloyd iterations).
+
+    ``H`` = the k centroids, ``W`` = the one-hot assignments with its zeros filled with a small
+    fraction of ``mean(S)``: ``W H`` is the k-means approximation of ``S``. Distances come from
+    products with ``S`` (``||s_i - c||^2 = ||s_i||^2 - 2 s_i . c + ||c||^2``), so no (n, m)
+    temporary is formed.
+    """
+    n = op.n
+    A = op.A
+    scale = op.rs if op.rs is not None else np.ones(n)
+    row_norm2 = np.einsum("ij,ij->i", A, A, dtype=np.float64) * scale**2
+    chosen = [int(rng.integers(n))]
+    closest = np.full(n, np.inf)
+    for _ in range(1, k):  # D^2 sampling: each new centre is a row of S
+        c = chosen[-1]
+        dots = (A @ A[c]).astype(np.float64) * scale * scale[c]
+        closest = np.minimum(closest, np.maximum(row_norm2 - 2 * dots + row_norm2[c], 0.0))
+        total = closest.sum()
+        chosen.append(int(rng.choice(n, p=closest / total)) if total > 0 else int(rng.integers(n)))
+    onehot = np.zeros((k, n))
+    onehot[np.arange(k), chosen] = 1.0
+    centres = op.Wt_S(onehot)  # (k, m): the chosen rows of S
+    assign = None
+    for _ in range(n_iter):
+        d2 = np.sum(centres**2, axis=1)[None, :] - 2 * op.S_Ht(centres)  # + ||s_i||^2, same per row
+        new = np.argmin(d2, axis=1)
+        if assign is not None and np.array_equal(new, assign):
+            break
+        assign = new
+        counts = np.bincount(assign, minlength=k)
+        onehot = np.zeros((k, n))
+        onehot[assign, np.arange(n)] = 1.0
+        empty = counts == 0
+        counts[empty] = 1
+        update = op.Wt_S(onehot) / counts[:, None]
+        centres = np.where(empty[:, None], centres, update)  # an emptied cluster keeps its centre
+    W = np.zeros((n, k))
+    W[np.arange(n), assign] = 1.0
+    W[W == 0] = 1e-2 * max(mean_S, np.finfo(float).tiny)
+    H = np.maximum(centres, 0.0)
+    return W, H
+
+
 def _init_nndsvd(op: _ImplicitS, k: int, mean_S: float, rng) -> tuple[np.ndarray, np.ndarray]:
     """NNDSVD (Boutsidis & Gallopoulos 2008), zeros filled with ``mean(S)``.
 
@@ -680,7 +724,7 @@ def sparse_nmf(
     sparsity: float | None = None,
     mu: float | None = None,
     solver: Literal["hals", "anls"] = "hals",
-    init: Literal["nndsvd", "random"] | tuple[np.ndarray, np.ndarray] = "nndsvd",
+    init: Literal["nndsvd", "random", "kmeans"] | tuple[np.ndarray, np.ndarray] = "nndsvd",
     max_iter: int = 200,
     tol: float = 1e-3,
     seed: int | None = 0,
@@ -713,11 +757,13 @@ def sparse_nmf(
     solver : {"hals", "anls"}
         ``"hals"``: accelerated hierarchical ALS (fast, default).
         ``"anls"``: alternating NNLS by block principal pivoting (reference).
-    init : {"nndsvd", "random"} or (W0, H0)
+    init : {"nndsvd", "random", "kmeans"} or (W0, H0)
         ``"nndsvd"``: NNDSVD from a truncated SVD of ``S`` (ARPACK ``svds``
         on an implicit operator, start vector from ``seed``), zeros filled
         with ``mean(S)`` (sklearn's ``'nndsvda'``).  ``"random"``:
         ``|N(0,1)| * sqrt(mean(S) / k)`` from ``np.random.default_rng(seed)``.
+        ``"kmeans"``: k-means of the rows of ``S`` with seeded k-means++ centres
+        (``H`` = centroids, ``W`` = assignments).
         A tuple gives explicit starting factors of shapes (n, k) and (k, m)
         (warm starts); they are copied.
     max_iter : int
@@ -758,7 +804,7 @@ def sparse_nmf(
         try:
             W0, H0 = init
         except (TypeError, ValueError):
-            raise ValueError("init must be 'nndsvd', 'random' or a (W0, H0) tuple") from None
+            raise ValueError("init must be 'nndsvd', 'random', 'kmeans' or a (W0, H0) tuple") from None
         W0, H0 = _check_factors(W0, H0, n, m, k)
     symmetric = bool(symmetric)
     if symmetric:
@@ -786,6 +832,8 @@ def sparse_nmf(
         W, H = W0.copy(), H0.copy()
     elif init == "random":
         W, H = _init_random(n, m, k, mean_S, rng)
+    elif init == "kmeans":
+        W, H = _init_kmeans(op, k, mean_S, rng)
     else:
         try:
             W, H = _init_nndsvd(op, k, mean_S, rng)

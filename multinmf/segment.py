@@ -45,6 +45,7 @@ class Params:
     sparsity: float | None = None
     mu: float | None = None
     init: str = "nndsvd"
+    n_init: int = 1
     max_iter: int | None = None
     tol: float | None = None
     seed: int = 0
@@ -77,6 +78,7 @@ class Params:
         if self.max_iter is not None:
             _check_integer("max_iter", self.max_iter, 1)
         _check_integer("seed", self.seed, 0)
+        _check_integer("n_init", self.n_init, 1)
         _check_integer("proxy_faces", self.proxy_faces, 50)
         _check_integer("patch_faces", self.patch_faces, 50)
         parse_bytes(self.max_memory)
@@ -109,6 +111,13 @@ class Factorization:
     n_iter: int
 
 
+def restarts(params: Params) -> list[tuple[str, int]]:
+    """``(init, seed)`` of the ``n_init`` NMF runs: ``params.init`` with seeds ``seed, seed+1, ...``;
+    NNDSVD is deterministic, so its extra runs start from random factors instead."""
+    extra = "random" if params.init == "nndsvd" else params.init
+    return [(params.init if i == 0 else extra, params.seed + i) for i in range(params.n_init)]
+
+
 def factorize(problem: AffinityProblem, k: int, params: Params) -> Factorization:
     """Rank-``k`` soft memberships of ``problem`` by sparse NMF or the spectral baseline."""
     if params.method == "spectral":
@@ -118,8 +127,9 @@ def factorize(problem: AffinityProblem, k: int, params: Params) -> Factorization
         return Factorization(result.memberships, None, np.zeros(0), 0)
     options = {name: getattr(params, name) for name in ("sparsity", "mu", "max_iter", "tol")
                if getattr(params, name) is not None}
-    result = sparse_nmf(problem.affinity, k, row_scale=problem.row_scale, symmetric=True,
-                        solver=params.solver, init=params.init, seed=params.seed, **options)
+    result = min((sparse_nmf(problem.affinity, k, row_scale=problem.row_scale, symmetric=True,
+                             solver=params.solver, init=init, seed=seed, **options)
+                  for init, seed in restarts(params)), key=lambda r: r.objective[-1])
     return Factorization(result.memberships, result.W.astype(np.float32), result.objective, result.n_iter)
 
 
@@ -318,7 +328,10 @@ class NMFSegmenter:
         :func:`multinmf.nmf.default_regularization`).
     mu : float, optional
         Frobenius penalty μ on the basis W (default: scaled likewise).
-    init : {"nndsvd", "random"}, default "nndsvd"
+    init : {"nndsvd", "random", "kmeans"}, default "nndsvd"
+        NMF starting point (``"kmeans"``: k-means++ seeded k-means of the rows of S).
+    n_init : int, default 1
+        NMF runs; the one with the lowest objective is kept (see :func:`restarts`).
     max_iter, tol : optional
         NMF stopping rule (defaults: the solver's).
     seed : int, default 0
@@ -364,7 +377,7 @@ class NMFSegmenter:
     def __init__(self, n_segments: int = 5, *, method: str = "nmf", resolution: str = "multires",
                  solver: str = "hals", affinity: str = "gaussian", sigma: float | None = None,
                  delta: float = 0.03, eta: float = 0.15, sparsity: float | None = None,
-                 mu: float | None = None, init: str = "nndsvd", max_iter: int | None = None,
+                 mu: float | None = None, init: str = "nndsvd", n_init: int = 1, max_iter: int | None = None,
                  tol: float | None = None, seed: int = 0, split_regions: bool = True,
                  min_region_fraction: float = 0.005, proxy_faces: int = 3000, refine: bool = True,
                  patch_nmf: bool = False,
@@ -381,6 +394,7 @@ class NMFSegmenter:
         self.sparsity = sparsity
         self.mu = mu
         self.init = init
+        self.n_init = n_init
         self.max_iter = max_iter
         self.tol = tol
         self.seed = seed

@@ -66,11 +66,24 @@ def test_evaluate_command_writes_tables(psb, tmp_path, monkeypatch, capsys):
     monkeypatch.setenv("MULTINMF_CACHE", str(tmp_path / "cache"))
     assert main(["evaluate", "--psb", str(psb), "--out", str(tmp_path / "ev"), "--quiet"]) == 0
     table = (tmp_path / "ev" / "per_model.tsv").read_text().splitlines()
-    assert table[0].startswith("id\tcategory\tfaces\tk\tcd") and len(table) == 3
+    assert table[0].startswith("id\tcategory\tfaces\tk\thuman_k\tcd") and len(table) == 3
+    assert table[1].split("\t")[3:5] == ["4,5", "4-5"]
     summary = (tmp_path / "ev" / "summary.md").read_text()
     assert "Human (leave-one-out)" in summary and "| Table | 1 |" in summary
     assert "Human (leave-one-out)" in capsys.readouterr().out
     assert len(list((tmp_path / "cache").glob("human_*.json"))) == 2
+
+
+def test_auto_k_reports_how_often_k_is_in_the_human_range(psb, tmp_path, monkeypatch):
+    monkeypatch.setenv("MULTINMF_CACHE", str(tmp_path / "cache"))
+    assert main(["evaluate", "--psb", str(psb), "-k", "auto", "--out", str(tmp_path / "ev"), "--quiet"]) == 0
+    rows = [line.split("\t") for line in (tmp_path / "ev" / "per_model.tsv").read_text().splitlines()[1:]]
+    inside = 0
+    for row in rows:
+        low, high = map(int, row[4].split("-"))
+        inside += low <= int(row[3]) <= high  # one chosen k per model
+    summary = (tmp_path / "ev" / "summary.md").read_text()
+    assert f"human segment counts: {inside} of 2 models" in summary
 
 
 def test_unknown_model_is_refused(psb, tmp_path, capsys):

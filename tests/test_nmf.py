@@ -172,7 +172,8 @@ def test_nnls_bpp_special_cases():
 
 
 # --------------------------------------------------------------------------- objective
-MONOTONE_CASES = list(itertools.product(("hals", "anls"), ("nndsvd", "random"), (False, True), (False, True)))
+MONOTONE_CASES = list(itertools.product(("hals", "anls"), ("nndsvd", "random", "kmeans"), (False, True),
+                                        (False, True)))
 
 
 @pytest.mark.parametrize("solver,init,use_row_scale,symmetric", MONOTONE_CASES)
@@ -382,7 +383,7 @@ def test_nmf_memberships_and_zero_columns():
 
 # --------------------------------------------------------------------------- planted solution
 @pytest.mark.parametrize("seed", [0, 1, 2])
-@pytest.mark.parametrize("init", ["nndsvd", "random"])
+@pytest.mark.parametrize("init", ["nndsvd", "random", "kmeans"])
 @pytest.mark.parametrize("solver", ["hals", "anls"])
 def test_planted_blocks_are_recovered(solver, init, seed):
     A, rs, truth = planted_blocks(seed)
@@ -395,9 +396,19 @@ def test_planted_blocks_are_recovered(solver, init, seed):
     assert np.linalg.norm(S - r.W @ r.H) <= 0.02 * np.linalg.norm(S)
 
 
+def test_kmeans_init_is_the_kmeans_approximation():
+    A, rs, truth = planted_blocks(0)
+    start = sparse_nmf(A, 4, row_scale=rs, symmetric=True, init="kmeans", seed=0, max_iter=0)
+    assert is_permutation_of(start.W.argmax(axis=1), truth)  # W: the (filled) one-hot assignments
+    S = A.astype(np.float64) * rs[:, None]
+    for r in range(4):  # H: the centroid of each cluster's rows of S
+        members = start.W.argmax(axis=1) == r
+        np.testing.assert_allclose(start.H[r], S[members].mean(axis=0), rtol=1e-5, atol=1e-12)
+
+
 # --------------------------------------------------------------------------- determinism / init
 @pytest.mark.parametrize("solver", ["hals", "anls"])
-@pytest.mark.parametrize("init", ["nndsvd", "random"])
+@pytest.mark.parametrize("init", ["nndsvd", "random", "kmeans"])
 def test_same_seed_same_result(solver, init):
     A = random_matrix(7, 60, 60, symmetric=True, dtype=np.float32)  # 60 > 16: NNDSVD goes through ARPACK
     rs = 1.0 / A.astype(np.float64).sum(axis=1)
@@ -407,7 +418,7 @@ def test_same_seed_same_result(solver, init):
     np.testing.assert_array_equal(runs[0].H, runs[1].H)
     np.testing.assert_array_equal(runs[0].objective, runs[1].objective)
     np.testing.assert_array_equal(runs[0].memberships, runs[1].memberships)
-    if init == "random":
+    if init != "nndsvd":
         other = sparse_nmf(A, 4, row_scale=rs, symmetric=True, solver=solver, init=init, seed=12, max_iter=0)
         first = sparse_nmf(A, 4, row_scale=rs, symmetric=True, solver=solver, init=init, seed=11, max_iter=0)
         assert not np.array_equal(other.W, first.W)

@@ -37,6 +37,14 @@ def test_full_resolution_recovers_the_parts_for_five_seeds(shape, problem, init)
     assert max(errors) <= 0.05, errors
 
 
+def test_restarts_keep_the_lowest_objective(shape, problem):
+    single = [segment_problem(problem, shape.n_parts, init=init, seed=seed).objective[-1]
+              for init, seed in (("nndsvd", 0), ("random", 1), ("random", 2))]
+    best = segment_problem(problem, shape.n_parts, n_init=3)
+    assert best.objective[-1] == min(single)
+    assert best.params["n_init"] == 3
+
+
 def test_default_pipeline_recovers_the_parts(shape):
     result = segment(shape.vertices, shape.faces, shape.n_parts)
     assert rand_error(shape, result.labels) <= 0.05

@@ -1,0 +1,135 @@
+"""Ablation of the quality levers: one change at a time against the default pipeline.
+
+Every variant is the default pipeline (``multinmf.segment.segment_many`` with default parameters,
+multires) with one parameter changed, scored with the benchmark protocol of ``multinmf evaluate``
+(``multinmf.evaluate.evaluate_model``: one run per distinct human segment count, every human
+segmentation compared with the run of its own count). The spectral baseline is run through the
+same proxy, projection and refinement. Models: the first of each category (19) by default, so a
+run stays near 20 minutes on 2 cores; the final numbers of the chosen defaults come from
+``make evaluate`` on all 57 models.
+
+Usage::
+
+    python experiments/ablation.py [--models 1,21,...] [--variants default,n_init=3] [--jobs 2]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import common  # noqa: E402
+
+from multinmf.evaluate import discover, evaluate_model, human_table, mean_scores, segmenter  # noqa: E402
+
+#: name -> (what changes, parameters given to the pipeline)
+VARIANTS: dict[str, tuple[str, dict]] = {
+    "default": ("the default pipeline", {}),
+    "reciprocal": ("reciprocal affinity 1/d (the paper's) instead of Gaussian", {"affinity": "reciprocal"}),
+    "delta=0.1": ("geodesic weight δ 0.03 → 0.1", {"delta": 0.1}),
+    "delta=0.01": ("geodesic weight δ 0.03 → 0.01", {"delta": 0.01}),
+    "eta=1": ("no concavity weighting: convex weight η 0.15 → 1", {"eta": 1.0}),
+    "eta=0.05": ("stronger concavity weighting: η 0.15 → 0.05", {"eta": 0.05}),
+    "sparsity=0": ("no L1 sparsity on H (λ = 0)", {"sparsity": 0.0}),
+    "init=random": ("random NMF initialisation instead of NNDSVD", {"init": "random"}),
+    "init=kmeans": ("k-means++ seeded k-means initialisation", {"init": "kmeans"}),
+    "n_init=3": ("3 NMF runs (NNDSVD + 2 random), lowest objective kept", {"n_init": 3}),
+    "kmeans,n_init=3": ("3 k-means++ initialised runs, lowest objective kept", {"init": "kmeans", "n_init": 3}),
+    "no-refine": ("plain projection, no graph cut", {"refine": False}),
+    "patch-nmf": ("patch-local NMF before the graph cut", {"patch_nmf": True}),
+    "smoothing=0.5": ("graph-cut λ 1 → 0.5", {"smoothing": 0.5}),
+    "smoothing=3": ("graph-cut λ 1 → 3", {"smoothing": 3.0}),
+    "band=3": ("refinement band 1.5 → 3 proxy edges", {"band_width": 3.0}),
+    "min-region=0.02": ("merge regions under 2 % of the area (default 0.5 %)", {"min_region_fraction": 0.02}),
+    "proxy=5000": ("proxy of 5000 faces (default 3000)", {"proxy_faces": 5000}),
+    "spectral": ("spectral baseline (Liu & Zhang), same proxy and refinement", {"method": "spectral"}),
+}
+
+
+def first_of_each_category(psb: Path) -> list[str]:
+    seen: dict[str, str] = {}
+    for model in discover(psb):
+        seen.setdefault(model.category, model.id)
+    return list(seen.values())
+
+
+def run_one(task: tuple[str, str, Path]) -> dict:
+    """Score one variant on one model (runs in a worker process, BLAS on one thread)."""
+    variant, model_id, psb = task
+    with common.limit_threads(1):
+        [model] = discover(psb, [model_id])
+        row = evaluate_model(model, segmenter("protocol", **VARIANTS[variant][1]))
+    return {"variant": variant, **row}
+
+
+def report(rows: list[dict], names: list[str], models: list[str], human: dict, snapshot, wall: float) -> str:
+    base = {r["id"]: r for r in rows if r["variant"] == "default"}
+    table = []
+    for name in names:
+        group = [r for r in rows if r["variant"] == name]
+        means = mean_scores(group)
+        better = worse = None
+        if base and name != "default":
+            delta = [r["ri"] - base[r["id"]]["ri"] for r in group if r["id"] in base]
+            better, worse = sum(d < -1e-4 for d in delta), sum(d > 1e-4 for d in delta)
+        table.append([name, VARIANTS[name][0], means["ri"], means["cd"], means["gce"],
+                      float(np.mean([r["seconds"] for r in group])), better, worse])
+    human_means = mean_scores([human[m] for m in models])
+    table.append(["Human", "human segmentations against each other (leave-one-out)", human_means["ri"],
+                  human_means["cd"], human_means["gce"], None, None, None])
+    return "\n".join([
+        "# Ablation of the quality levers",
+        "",
+        common.provenance(snapshot),
+        f"{len(models)} models (the first of each category: {', '.join(models)}); benchmark k protocol; "
+        f"seed 0; one change per row against the default pipeline (multires). Wall time of the run "
+        f"{wall / 60:.1f} min. Seconds: mean `segment_many` wall time per model (all its k), BLAS "
+        "on one thread, two models at a time on the 2-core machine.",
+        "",
+        common.markdown_table(["variant", "change", "RI err", "CD", "GCE", "s / model",
+                               "models RI better", "models RI worse"], table,
+                              digits=[0, 0, 4, 4, 4, 2, 0, 0]),
+        "Lower is better for every score. *better / worse*: models whose RI error moved by more than "
+        "1e-4 against the default.",
+        "",
+    ])
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--models", help="comma-separated model ids (default: first of each category)")
+    parser.add_argument("--variants", help=f"comma-separated variants (default all: {', '.join(VARIANTS)})")
+    parser.add_argument("--jobs", type=int, default=2, help="worker processes (default 2)")
+    parser.add_argument("--out", type=Path, default=common.RESULTS / "ablation.md")
+    args = parser.parse_args(argv)
+
+    psb = common.require_psb()
+    models = args.models.split(",") if args.models else first_of_each_category(psb)
+    names = args.variants.split(",") if args.variants else list(VARIANTS)
+    unknown = sorted(set(names) - set(VARIANTS))
+    if unknown:
+        parser.error(f"unknown variants: {', '.join(unknown)}")
+    snapshot = common.CodeSnapshot.take()
+    clock = common.Stopwatch()
+    tasks = [(name, model, psb) for name in names for model in models]
+    rows = []
+    with ProcessPoolExecutor(max_workers=args.jobs) as pool:
+        for i, row in enumerate(pool.map(run_one, tasks), 1):
+            rows.append(row)
+            common.log(f"[{i}/{len(tasks)}] {row['variant']} model {row['id']}: RI {row['ri']:.3f} "
+                       f"CD {row['cd']:.3f} ({row['seconds']:.1f} s)")
+    human = human_table(discover(psb, models), Path(os.environ.get("MULTINMF_CACHE",
+                                                                   Path.home() / ".cache" / "multinmf")))
+    common.write_markdown(args.out, report(rows, names, models, human, snapshot, clock()))
+    common.log(f"wrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
