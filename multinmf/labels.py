@@ -51,6 +51,20 @@ def split_disconnected(labels: np.ndarray, graph: DualGraph) -> np.ndarray:
     return regions.astype(np.int64)
 
 
+def pieces_per_label(labels: np.ndarray, graph: DualGraph) -> np.ndarray:
+    """Number of connected pieces of every label (1 everywhere = every region is connected).
+
+    Returns
+    -------
+    (labels.max() + 1,) int64 array
+        0 for label values that do not occur.
+    """
+    labels = np.asarray(labels, dtype=np.int64)
+    pieces = split_disconnected(labels, graph)
+    first = np.unique(pieces, return_index=True)[1]
+    return np.bincount(labels[first], minlength=int(labels.max()) + 1 if len(labels) else 0)
+
+
 def merge_small_regions(
     labels: np.ndarray,
     graph: DualGraph,

@@ -868,7 +868,9 @@ def decimate(vertices: np.ndarray, faces: np.ndarray, target: int) -> tuple[np.n
     stacks vertices on the intersections of the original planes). Its error thresholds are
     absolute, so it also stalls on large coordinates. So, before decimating, edges shorter than
     ``_WELD_FRACTION`` of the mean edge length are collapsed (degenerate and duplicate triangles
-    dropped) and large coordinates are scaled down to a box ``_MAX_EXTENT`` wide; decimation then runs in up to
+    dropped), an input more than ``_CLUSTER_RATIO`` times the target is reduced to about
+    ``_CLUSTER_FACES`` times the target by vertex clustering on a grid (:func:`_cluster_vertices`),
+    and large coordinates are scaled down to a box ``_MAX_EXTENT`` wide; decimation then runs in up to
     ``_QEM_PASSES`` passes (each re-initialises the normals its flip test compares against),
     welding again between passes, until the face count is within ``_TOLERANCE`` of the target.
 
@@ -894,6 +896,8 @@ def decimate(vertices: np.ndarray, faces: np.ndarray, target: int) -> tuple[np.n
     if len(F) <= target:
         return V, F
     V, F = _weld_short_edges(V, F)
+    if len(F) > _CLUSTER_RATIO * target:
+        V, F = _cluster_vertices(V, F, _CLUSTER_FACES * target)
     size = float(np.ptp(V, axis=0).max()) if len(V) else 0.0
     origin, scale = (V.min(axis=0), size / _MAX_EXTENT) if size > _MAX_EXTENT else (np.zeros(3), 1.0)
     if scale != 1.0:
@@ -910,6 +914,12 @@ def decimate(vertices: np.ndarray, faces: np.ndarray, target: int) -> tuple[np.n
 
 #: decimate: edges shorter than this fraction of the mean edge length are collapsed first.
 _WELD_FRACTION = 1e-2
+#: decimate: inputs over this many times the target are clustered on a grid first (quadric
+#: decimation alone leaves long thin triangles on flat parts and crowds faces on curved ones;
+#: the proxy's faces are the NMF's samples, so uneven faces bias the segmentation) ...
+_CLUSTER_RATIO = 8
+#: ... down to about this many times the target.
+_CLUSTER_FACES = 4
 #: decimate: meshes wider than this are scaled down to it (fast-simplification's error thresholds
 #: are absolute: 1e-9 (iteration + 3)^7, so very large coordinates stop its collapses early).
 _MAX_EXTENT = 10.0
@@ -933,11 +943,7 @@ def _compact(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.nd
 
 
 def _weld_short_edges(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Collapse edges shorter than ``_WELD_FRACTION`` of the mean edge length into their means.
-
-    Degenerate triangles are dropped; triangles left on the same three vertices are kept once,
-    except that a pair of opposite orientations (a flat fin) goes altogether.
-    """
+    """Collapse edges shorter than ``_WELD_FRACTION`` of the mean edge length into their means."""
     if len(faces) == 0:
         return vertices, faces
     a, b = faces.ravel(), faces[:, [1, 2, 0]].ravel()
@@ -946,11 +952,45 @@ def _weld_short_edges(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarr
     short = length < _WELD_FRACTION * length.mean()
     if not short.any():
         return vertices, faces
+    return _merge_connected(vertices, faces, a[short], b[short])
+
+
+def _cluster_vertices(vertices: np.ndarray, faces: np.ndarray, n_faces: int) -> tuple[np.ndarray, np.ndarray]:
+    """Vertex clustering on a grid sized for about ``n_faces`` faces.
+
+    A cell's vertices merge when they are connected by edges inside the cell, so two sheets that
+    pass through one cell (the sides of a thin part) stay apart. About three faces per cell of
+    area ``h^2`` come out (a surface crosses more cells than its area suggests, and each cluster
+    vertex has about two faces).
+    """
+    stride = max(1, len(faces) // 100_000)  # the area of a regular sample is plenty for a cell size
+    sample = faces[::stride]
+    a, b, c = (vertices[sample[:, i]] for i in range(3))
+    cross = np.cross(b - a, c - a)
+    area = 0.5 * np.sqrt(np.einsum("ij,ij->i", cross, cross)).sum() * (len(faces) / len(sample))
+    h = np.sqrt(3.0 * area / max(n_faces, 1))
+    if not h > 0:
+        return vertices, faces
+    cell = np.floor((vertices - vertices.min(axis=0)) / h).astype(np.int64)
+    dims = cell.max(axis=0) + 1
+    cell_id = (cell[:, 0] * dims[1] + cell[:, 1]) * dims[2] + cell[:, 2]
+    i, j = faces.ravel(), faces[:, [1, 2, 0]].ravel()
+    inside = cell_id[i] == cell_id[j]
+    return _merge_connected(vertices, faces, i[inside], j[inside])
+
+
+def _merge_connected(vertices: np.ndarray, faces: np.ndarray, a: np.ndarray,
+                     b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Merge the vertices joined by the edges ``(a, b)`` into their means.
+
+    Degenerate triangles are dropped; triangles left on the same three vertices are kept once,
+    except that a pair of opposite orientations (a flat fin) goes altogether.
+    """
     import scipy.sparse as sp
     from scipy.sparse.csgraph import connected_components
 
     n = len(vertices)
-    graph = sp.csr_matrix((np.ones(int(short.sum()), dtype=np.int8), (a[short], b[short])), shape=(n, n))
+    graph = sp.csr_matrix((np.ones(len(a), dtype=np.int8), (a, b)), shape=(n, n))
     n_groups, group = connected_components(graph, directed=False)
     count = np.bincount(group, minlength=n_groups)
     V = np.stack([np.bincount(group, vertices[:, k], n_groups) for k in range(3)], axis=1) / count[:, None]

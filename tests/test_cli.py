@@ -113,3 +113,26 @@ def test_teapot_with_four_components_segments(tmp_path):
     assert main(["segment", str(path), "-k", "4", "-o", str(tmp_path / "t.ply"), "--seg",
                  str(tmp_path / "t.seg"), "--quiet"]) == 0
     assert len(read_seg(tmp_path / "t.seg")) == load_mesh(path).n_source_faces
+
+
+@pytest.mark.parametrize("name, min_regions", [("stanford-bunny.obj", 6), ("ogre.obj", 6)])
+def test_real_meshes_give_connected_regions_without_fragments(name, min_regions, tmp_path):
+    """The bunny (holes) and the ogre (44 components): every region connected, and every region
+    under the minimum area (0.5 %) is a whole component of the mesh, not a stray fragment."""
+    from multinmf.graph import dual_graph
+    from multinmf.labels import pieces_per_label
+
+    path = shared_file(f"meshes/{name}")
+    assert main(["segment", str(path), "-k", "6", "-o", str(tmp_path / "m.ply"), "--seg",
+                 str(tmp_path / "m.seg"), "--quiet"]) == 0
+    mesh = load_mesh(path)
+    labels = read_seg(tmp_path / "m.seg")[mesh.face_origin]
+    graph = dual_graph(mesh)
+    pieces = pieces_per_label(labels, graph)
+    assert np.all(pieces == 1) and len(pieces) >= min_regions
+    _, component = graph.components()
+    area = np.bincount(labels, weights=mesh.face_areas)
+    for region in np.flatnonzero(area < 0.005 * area.sum()):
+        members = labels == region
+        owner = np.unique(component[members])
+        assert len(owner) == 1 and np.all(members[component == owner[0]]), f"region {region} is a fragment"

@@ -3,7 +3,8 @@
 import numpy as np
 
 from multinmf.graph import dual_graph
-from multinmf.labels import finalize_labels, merge_small_regions, number_by_area, shared_edge_lengths, split_disconnected
+from multinmf.labels import (finalize_labels, merge_small_regions, number_by_area, pieces_per_label,
+                             shared_edge_lengths, split_disconnected)
 from multinmf.mesh import from_arrays
 
 from conftest import grid
@@ -60,3 +61,10 @@ def test_finalize_yields_connected_regions():
     assert final.max() + 1 < 8
     for region in np.unique(final):
         assert len(np.unique(split_disconnected((final == region).astype(int), graph)[final == region])) == 1
+
+
+def test_pieces_per_label_counts_connected_pieces():
+    mesh, graph, cell = strip(8)
+    labels = np.where(cell < 2, 0, np.where(cell < 4, 1, np.where(cell < 6, 0, 3)))
+    assert pieces_per_label(labels, graph).tolist() == [2, 1, 0, 1]  # label 2 is absent
+    assert pieces_per_label(finalize_labels(labels, mesh, graph, min_region_fraction=0.0), graph).tolist() == [1] * 4
