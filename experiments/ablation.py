@@ -36,6 +36,7 @@ VARIANTS: dict[str, tuple[str, dict]] = {
     "delta=0.01": ("geodesic weight δ 0.03 → 0.01", {"delta": 0.01}),
     "eta=1": ("no concavity weighting: convex weight η 0.15 → 1", {"eta": 1.0}),
     "eta=0.05": ("stronger concavity weighting: η 0.15 → 0.05", {"eta": 0.05}),
+    "area": ("area-weighted affinity a_i K_ij a_j", {"area_weighted": True}),
     "sparsity=0": ("no L1 sparsity on H (λ = 0)", {"sparsity": 0.0}),
     "init=random": ("random NMF initialisation instead of NNDSVD", {"init": "random"}),
     "init=kmeans": ("k-means++ seeded k-means initialisation", {"init": "kmeans"}),

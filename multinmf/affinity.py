@@ -123,6 +123,16 @@ def affinity_inplace(G: np.ndarray, kind: str = "reciprocal", sigma: float | Non
     return G
 
 
+def weight_by_area(A: np.ndarray, areas: np.ndarray) -> np.ndarray:
+    """``A_ij *= a_i a_j`` in place, ``a = areas / mean(areas)`` (stays symmetric)."""
+    mean = areas.mean() if len(areas) else 1.0
+    a = (areas / mean if mean > 0 else np.ones_like(areas)).astype(A.dtype)
+    for rows in _row_blocks(len(A), A.shape[1]):
+        A[rows] *= a[rows, None]
+        A[rows] *= a[None, :]
+    return A
+
+
 def degrees(A: np.ndarray) -> np.ndarray:
     """Row sums ``d = A 1`` as float64, (m,); strictly positive for the affinities above."""
     d = np.empty(len(A), dtype=np.float64)
@@ -183,10 +193,16 @@ def prepare_affinity(
     delta: float = 0.03,
     eta: float = 0.15,
     sigma: float | None = None,
+    area_weighted: bool = False,
     max_memory: int | str = DEFAULT_MAX_MEMORY,
     progress: bool = False,
 ) -> AffinityProblem:
     """Dual graph, distances and affinity of ``mesh`` (everything that does not depend on k).
+
+    With ``area_weighted`` the affinity becomes ``a_i K_ij a_j`` (``a``: face areas over their
+    mean), so that the Markov matrix ``S_ij = K_ij a_j / sum_l K_il a_l`` averages over the
+    surface rather than over faces, whatever the triangulation's density (the paper's
+    suggestion for meshes with uneven triangles).
 
     Raises
     ------
@@ -206,6 +222,8 @@ def prepare_affinity(
         G = geodesic_distances(graph, weights, progress=bar.update)
     with timer.stage("affinity"):
         A = affinity_inplace(G, affinity, sigma)
+        if area_weighted:
+            weight_by_area(A, mesh.face_areas)
         row_scale = 1.0 / degrees(A)
     return AffinityProblem(mesh, graph, A, row_scale, timer.seconds)
 

@@ -42,6 +42,7 @@ class Params:
     sigma: float | None = None
     delta: float = 0.03
     eta: float = 0.15
+    area_weighted: bool = False
     sparsity: float | None = None
     mu: float | None = None
     init: str = "nndsvd"
@@ -84,7 +85,8 @@ class Params:
         parse_bytes(self.max_memory)
 
     def affinity_options(self) -> dict[str, Any]:
-        return dict(affinity=self.affinity, sigma=self.sigma, delta=self.delta, eta=self.eta)
+        return dict(affinity=self.affinity, sigma=self.sigma, delta=self.delta, eta=self.eta,
+                    area_weighted=self.area_weighted)
 
     def to_json(self) -> dict[str, Any]:
         return {key: value for key, value in dataclasses.asdict(self).items() if key != "progress"}
@@ -323,6 +325,9 @@ class NMFSegmenter:
         Weight of the geodesic term in the local distance (the rest is angular).
     eta : float, default 0.15
         Angular weight of convex edges (concave edges weigh 1).
+    area_weighted : bool, default False
+        Weight the affinity by face areas (``a_i K_ij a_j``), so that uneven triangles do not
+        bias the factorisation.
     sparsity : float, optional
         L1 penalty λ on the memberships H (default: scaled to the matrix, see
         :func:`multinmf.nmf.default_regularization`).
@@ -376,7 +381,8 @@ class NMFSegmenter:
 
     def __init__(self, n_segments: int = 5, *, method: str = "nmf", resolution: str = "multires",
                  solver: str = "hals", affinity: str = "gaussian", sigma: float | None = None,
-                 delta: float = 0.03, eta: float = 0.15, sparsity: float | None = None,
+                 delta: float = 0.03, eta: float = 0.15, area_weighted: bool = False,
+                 sparsity: float | None = None,
                  mu: float | None = None, init: str = "nndsvd", n_init: int = 1, max_iter: int | None = None,
                  tol: float | None = None, seed: int = 0, split_regions: bool = True,
                  min_region_fraction: float = 0.005, proxy_faces: int = 3000, refine: bool = True,
@@ -391,6 +397,7 @@ class NMFSegmenter:
         self.sigma = sigma
         self.delta = delta
         self.eta = eta
+        self.area_weighted = area_weighted
         self.sparsity = sparsity
         self.mu = mu
         self.init = init
