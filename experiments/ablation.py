@@ -33,21 +33,15 @@ VARIANTS: dict[str, tuple[str, dict]] = {
     "default": ("the default pipeline", {}),
     "reciprocal": ("reciprocal affinity 1/d (the paper's) instead of Gaussian", {"affinity": "reciprocal"}),
     "delta=0.1": ("geodesic weight δ 0.03 → 0.1", {"delta": 0.1}),
-    "delta=0.01": ("geodesic weight δ 0.03 → 0.01", {"delta": 0.01}),
     "eta=1": ("no concavity weighting: convex weight η 0.15 → 1", {"eta": 1.0}),
-    "eta=0.05": ("stronger concavity weighting: η 0.15 → 0.05", {"eta": 0.05}),
     "area": ("area-weighted affinity a_i K_ij a_j", {"area_weighted": True}),
     "sparsity=0": ("no L1 sparsity on H (λ = 0)", {"sparsity": 0.0}),
-    "init=random": ("random NMF initialisation instead of NNDSVD", {"init": "random"}),
     "init=kmeans": ("k-means++ seeded k-means initialisation", {"init": "kmeans"}),
     "n_init=3": ("3 NMF runs (NNDSVD + 2 random), lowest objective kept", {"n_init": 3}),
     "kmeans,n_init=3": ("3 k-means++ initialised runs, lowest objective kept", {"init": "kmeans", "n_init": 3}),
     "no-refine": ("plain projection, no graph cut", {"refine": False}),
     "patch-nmf": ("patch-local NMF before the graph cut", {"patch_nmf": True}),
-    "smoothing=0.5": ("graph-cut λ 1 → 0.5", {"smoothing": 0.5}),
     "smoothing=3": ("graph-cut λ 1 → 3", {"smoothing": 3.0}),
-    "band=3": ("refinement band 1.5 → 3 proxy edges", {"band_width": 3.0}),
-    "min-region=0.02": ("merge regions under 2 % of the area (default 0.5 %)", {"min_region_fraction": 0.02}),
     "proxy=5000": ("proxy of 5000 faces (default 3000)", {"proxy_faces": 5000}),
     "spectral": ("spectral baseline (Liu & Zhang), same proxy and refinement", {"method": "spectral"}),
 }
@@ -123,8 +117,8 @@ def main(argv: list[str] | None = None) -> int:
     with ProcessPoolExecutor(max_workers=args.jobs) as pool:
         for i, row in enumerate(pool.map(run_one, tasks), 1):
             rows.append(row)
-            common.log(f"[{i}/{len(tasks)}] {row['variant']} model {row['id']}: RI {row['ri']:.3f} "
-                       f"CD {row['cd']:.3f} ({row['seconds']:.1f} s)")
+            common.log(f"[{i}/{len(tasks)}] {row['variant']} model {row['id']}: RI {common.fmt(row['ri'])} "
+                       f"CD {common.fmt(row['cd'])} ({row['seconds']:.1f} s)")
     human = human_table(discover(psb, models), Path(os.environ.get("MULTINMF_CACHE",
                                                                    Path.home() / ".cache" / "multinmf")))
     common.write_markdown(args.out, report(rows, names, models, human, snapshot, clock()))

@@ -5,7 +5,8 @@ import pytest
 import scipy.sparse as sp
 from scipy.sparse.csgraph import dijkstra
 
-from multinmf.affinity import SIGMA_FRACTION, affinity_inplace, degrees, mean_finite_distance
+from multinmf.affinity import (SIGMA_FRACTION, affinity_inplace, degrees, mean_finite_distance, prepare_affinity,
+                               weight_by_area)
 from multinmf.graph import dual_graph, geodesic_distances, local_distances
 from multinmf.mesh import from_arrays
 
@@ -100,6 +101,23 @@ def test_gaussian_affinity_uses_half_the_mean_distance():
     np.testing.assert_allclose(A[finite], np.exp(-G[finite] ** 2 / (2 * sigma**2)), rtol=1e-5)
     assert np.all(np.diag(A) == 1) and np.all(A[:4, 4:] == 0)
     np.testing.assert_allclose(degrees(A), A.sum(axis=1), rtol=1e-6)
+
+
+def test_area_weighting_makes_the_markov_matrix_average_over_the_surface():
+    K = affinity_inplace(_two_components_distances(), "gaussian")
+    areas = np.array([1.0, 2.0, 3.0, 4.0, 1.0, 1.0, 2.0, 2.0])
+    A = weight_by_area(K.copy(), areas)
+    a = areas / areas.mean()
+    np.testing.assert_allclose(A, a[:, None] * K * a[None, :], rtol=1e-6)
+    assert np.allclose(A, A.T)
+    S = A / degrees(A)[:, None]  # diag(row_scale) A
+    np.testing.assert_allclose(S, K * a / (K @ a)[:, None], rtol=1e-5)
+
+
+def test_area_weighting_is_a_no_op_on_equal_faces():
+    mesh = from_arrays(*grid(4, 4))  # all faces have the same area
+    plain, weighted = (prepare_affinity(mesh, area_weighted=w) for w in (False, True))
+    np.testing.assert_allclose(weighted.affinity, plain.affinity, rtol=1e-6)
 
 
 def test_unknown_affinity_is_refused():
