@@ -55,6 +55,7 @@ experiments: install
 	$(BIN)/python experiments/solvers.py
 	$(BIN)/python experiments/figures.py
 	$(BIN)/python experiments/ablation.py
+	$(BIN)/python experiments/large_meshes.py
 	$(BIN)/python experiments/batch_benchmark.py --repeats 2
 
 clean:
