@@ -32,6 +32,7 @@ from multinmf.evaluate import discover, evaluate_model, human_table, mean_scores
 VARIANTS: dict[str, tuple[str, dict]] = {
     "default": ("the default pipeline", {}),
     "reciprocal": ("reciprocal affinity 1/d (the paper's) instead of Gaussian", {"affinity": "reciprocal"}),
+    "local": ("Gaussian with a width per face, σ_i = ½ mean distance from face i", {"affinity": "local"}),
     "delta=0.1": ("geodesic weight δ 0.03 → 0.1", {"delta": 0.1}),
     "eta=1": ("no concavity weighting: convex weight η 0.15 → 1", {"eta": 1.0}),
     "area": ("area-weighted affinity a_i K_ij a_j", {"area_weighted": True}),

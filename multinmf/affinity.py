@@ -19,7 +19,7 @@ from .errors import MemoryBudgetError, ParameterError
 from .graph import DualGraph, dual_graph, full_distance_bytes, geodesic_distances, local_distances
 from .mesh import Mesh
 
-AFFINITIES = ("reciprocal", "gaussian")
+AFFINITIES = ("reciprocal", "gaussian", "local")
 #: Automatic Gaussian width as a fraction of the mean finite distance.
 SIGMA_FRACTION = 0.5
 _BLOCK_ROWS_BYTES = 64 << 20
@@ -72,6 +72,19 @@ def mean_finite_distance(G: np.ndarray) -> float:
     return total / count if count > 0 else 1.0
 
 
+def _row_mean_finite(G: np.ndarray) -> np.ndarray:
+    """Mean finite off-diagonal distance of every row, (m,) float32 (1 for a lone face)."""
+    means = np.ones(len(G), dtype=np.float32)
+    for rows in _row_blocks(len(G), G.shape[1]):
+        block = G[rows]
+        finite = np.isfinite(block)
+        count = finite.sum(axis=1) - 1  # the zero diagonal
+        total = np.where(finite, block, 0).sum(axis=1, dtype=np.float64)
+        ok = (count > 0) & (total > 0)
+        means[rows][ok] = (total[ok] / count[ok]).astype(np.float32)
+    return means
+
+
 def affinity_inplace(G: np.ndarray, kind: str = "reciprocal", sigma: float | None = None) -> np.ndarray:
     """Turn distances into affinities, overwriting ``G``.
 
@@ -80,12 +93,15 @@ def affinity_inplace(G: np.ndarray, kind: str = "reciprocal", sigma: float | Non
     G : (m, m) float32 array
         Symmetric shortest-path distances, 0 on the diagonal, ``inf`` across components.
         Overwritten.
-    kind : {"reciprocal", "gaussian"}
+    kind : {"reciprocal", "gaussian", "local"}
         ``reciprocal``: ``A_ij = 1 / G_ij`` (the paper's Eq. 2). The diagonal, where ``G`` is 0,
         is set to the row's largest off-diagonal affinity (the nearest face's), so a face is as
         similar to itself as to its closest neighbour instead of infinitely similar.
         ``gaussian``: ``A_ij = exp(-G_ij^2 / (2 sigma^2))``, 1 on the diagonal.
-        Pairs in different components get 0 either way.
+        ``local``: ``A_ij = exp(-G_ij^2 / (2 sigma_i sigma_j))`` with a width per face,
+        ``sigma_i = SIGMA_FRACTION`` times the mean finite distance from face i (local scaling,
+        as in self-tuning spectral clustering); ``sigma`` is ignored.
+        Pairs in different components get 0 in every case.
     sigma : float, optional
         Gaussian width in distance units; default ``SIGMA_FRACTION`` (0.5) times the mean finite
         distance. Measured on the synthetic shapes: 0.5 separated parts for every seed and
@@ -99,6 +115,15 @@ def affinity_inplace(G: np.ndarray, kind: str = "reciprocal", sigma: float | Non
     if kind not in AFFINITIES:
         raise ParameterError(f"affinity must be one of {AFFINITIES}, got {kind!r}")
     m = len(G)
+    if kind == "local":
+        width = np.sqrt(SIGMA_FRACTION * _row_mean_finite(G))  # sqrt(sigma_i)
+        for rows in _row_blocks(m, m):
+            block = G[rows]
+            np.square(block, out=block)
+            block /= -2.0 * width[rows, None] * width[rows, None]
+            block /= width[None, :] * width[None, :]
+            np.exp(block, out=block)
+        return G
     if kind == "gaussian":
         if sigma is None:
             sigma = SIGMA_FRACTION * mean_finite_distance(G)

@@ -317,7 +317,7 @@ class NMFSegmenter:
         ``full`` builds a dense (m, m) matrix of the whole mesh and is bounded by ``max_memory``.
     solver : {"hals", "anls"}, default "hals"
         ``hals`` is the fast hierarchical ALS; ``anls`` the paper's alternating NNLS.
-    affinity : {"gaussian", "reciprocal"}, default "gaussian"
+    affinity : {"gaussian", "reciprocal", "local"}, default "gaussian"
         ``exp(-G^2 / 2 sigma^2)`` or the paper's ``1 / G``.
     sigma : float, optional
         Gaussian width in distance units (default half the mean distance).

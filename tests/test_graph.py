@@ -120,6 +120,16 @@ def test_area_weighting_is_a_no_op_on_equal_faces():
     np.testing.assert_allclose(weighted.affinity, plain.affinity, rtol=1e-6)
 
 
+def test_local_affinity_uses_a_width_per_face():
+    G = _two_components_distances()
+    finite = np.isfinite(G) & ~np.eye(len(G), dtype=bool)
+    sigma = SIGMA_FRACTION * np.array([G[i][finite[i]].mean() for i in range(len(G))])
+    A = affinity_inplace(G.copy(), "local")
+    expected = np.exp(-np.where(finite, G, 0) ** 2 / (2 * np.outer(sigma, sigma)))
+    np.testing.assert_allclose(A[finite], expected[finite], rtol=1e-5)
+    assert np.all(np.diag(A) == 1) and np.all(A[:4, 4:] == 0) and np.allclose(A, A.T)
+
+
 def test_unknown_affinity_is_refused():
     with pytest.raises(ValueError, match="affinity must be one of"):
         affinity_inplace(np.zeros((2, 2), np.float32), "cosine")
