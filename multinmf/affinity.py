@@ -19,7 +19,12 @@ from .errors import MemoryBudgetError, ParameterError
 from .graph import DualGraph, dual_graph, full_distance_bytes, geodesic_distances, local_distances
 from .mesh import Mesh
 
-AFFINITIES = ("reciprocal", "gaussian", "local")
+#: Affinities of one kind (see :func:`affinity_inplace`).
+KERNELS = ("reciprocal", "gaussian", "local")
+#: ``"adaptive"`` prepares both Gaussian widths; the segmentation keeps the factorisation whose
+#: cuts follow the more concave creases (see :func:`multinmf.segment.best_factorization`).
+ADAPTIVE = ("gaussian", "local")
+AFFINITIES = (*KERNELS, "adaptive")
 #: Automatic Gaussian width as a fraction of the mean finite distance.
 SIGMA_FRACTION = 0.5
 _BLOCK_ROWS_BYTES = 64 << 20
@@ -112,8 +117,8 @@ def affinity_inplace(G: np.ndarray, kind: str = "reciprocal", sigma: float | Non
     (m, m) float32 array
         ``G`` itself, now holding the affinity.
     """
-    if kind not in AFFINITIES:
-        raise ParameterError(f"affinity must be one of {AFFINITIES}, got {kind!r}")
+    if kind not in KERNELS:
+        raise ParameterError(f"affinity must be one of {KERNELS}, got {kind!r}")
     m = len(G)
     if kind == "local":
         width = np.sqrt(SIGMA_FRACTION * _row_mean_finite(G))  # sqrt(sigma_i)
@@ -190,6 +195,8 @@ class AffinityProblem:
     row_scale : (m,) float64 array
         ``1 / (A 1)``: the Markov matrix is ``S = diag(row_scale) A``.
     timings : dict
+    kind : str
+        The affinity kind (one of :data:`KERNELS`).
     """
 
     mesh: Mesh
@@ -197,12 +204,14 @@ class AffinityProblem:
     affinity: np.ndarray
     row_scale: np.ndarray
     timings: dict[str, float]
+    kind: str = "gaussian"
 
 
-def check_memory(n_faces: int, max_memory: int | str = DEFAULT_MAX_MEMORY) -> None:
-    """Refuse the full-resolution method when its estimated memory exceeds the budget."""
+def check_memory(n_faces: int, max_memory: int | str = DEFAULT_MAX_MEMORY, copies: int = 1) -> None:
+    """Refuse the full-resolution method when its estimated memory exceeds the budget
+    (``copies``: dense affinities kept at once, 2 for ``affinity="adaptive"``)."""
     budget = parse_bytes(max_memory)
-    needed = full_distance_bytes(n_faces)
+    needed = copies * full_distance_bytes(n_faces)
     if needed > budget:
         raise MemoryBudgetError(
             f"{n_faces} faces need about {format_bytes(needed)} at full resolution "
@@ -227,30 +236,61 @@ def prepare_affinity(
     With ``area_weighted`` the affinity becomes ``a_i K_ij a_j`` (``a``: face areas over their
     mean), so that the Markov matrix ``S_ij = K_ij a_j / sum_l K_il a_l`` averages over the
     surface rather than over faces, whatever the triangulation's density (the paper's
-    suggestion for meshes with uneven triangles).
+    suggestion for meshes with uneven triangles). ``affinity`` is one of :data:`KERNELS`; for
+    ``"adaptive"`` use :func:`prepare_affinities`.
 
     Raises
     ------
     MemoryBudgetError
         The dense (m, m) matrix would not fit in ``max_memory``.
     """
+    if affinity not in KERNELS:
+        raise ParameterError(f"affinity must be one of {KERNELS}, got {affinity!r}")
+    [problem] = prepare_affinities(mesh, affinity=affinity, delta=delta, eta=eta, sigma=sigma,
+                                   area_weighted=area_weighted, max_memory=max_memory, progress=progress)
+    return problem
+
+
+def prepare_affinities(
+    mesh: Mesh,
+    *,
+    affinity: str = "gaussian",
+    delta: float = 0.03,
+    eta: float = 0.15,
+    sigma: float | None = None,
+    area_weighted: bool = False,
+    max_memory: int | str = DEFAULT_MAX_MEMORY,
+    progress: bool = False,
+) -> list[AffinityProblem]:
+    """The affinity problems of ``mesh``: one per kind, two (:data:`ADAPTIVE`) for ``"adaptive"``.
+
+    The kinds share the dual graph and the all-pairs distances, which are computed once. The
+    parameters are those of :func:`prepare_affinity`; the memory budget counts one dense (m, m)
+    matrix per kind.
+    """
     _check_unit_interval("delta", delta)
     _check_non_negative("eta", eta)
     if affinity not in AFFINITIES:
         raise ParameterError(f"affinity must be one of {AFFINITIES}, got {affinity!r}")
-    check_memory(mesh.n_faces, max_memory)
+    kinds = ADAPTIVE if affinity == "adaptive" else (affinity,)
+    check_memory(mesh.n_faces, max_memory, copies=len(kinds))
     timer = Timer()
     with timer.stage("graph"):
         graph = dual_graph(mesh)
         weights = local_distances(mesh, graph, delta=delta, eta=eta)
     with timer.stage("distances"), _progress_bar(mesh.n_faces, "distances", progress) as bar:
         G = geodesic_distances(graph, weights, progress=bar.update)
-    with timer.stage("affinity"):
-        A = affinity_inplace(G, affinity, sigma)
-        if area_weighted:
-            weight_by_area(A, mesh.face_areas)
-        row_scale = 1.0 / degrees(A)
-    return AffinityProblem(mesh, graph, A, row_scale, timer.seconds)
+    problems = []
+    for n, kind in enumerate(kinds, 1):
+        with timer.stage("affinity"):
+            A = affinity_inplace(G if n == len(kinds) else G.copy(), kind, sigma)
+            if area_weighted:
+                weight_by_area(A, mesh.face_areas)
+            row_scale = 1.0 / degrees(A)
+        problems.append(AffinityProblem(mesh, graph, A, row_scale, {}, kind))
+    for problem in problems:
+        problem.timings = dict(timer.seconds)
+    return problems
 
 
 @contextmanager

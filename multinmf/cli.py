@@ -78,8 +78,10 @@ def build_parser() -> argparse.ArgumentParser:
     seg.add_argument("--resolution", default="multires", choices=["multires", "full"],
                      help="decimated proxy + refinement (default), or the dense method on every face")
     seg.add_argument("--solver", default="hals", choices=["hals", "anls"])
-    seg.add_argument("--affinity", default="gaussian", choices=["gaussian", "reciprocal", "local"],
-                     help="Gaussian with one width (default), the paper's reciprocal, or a width per face")
+    seg.add_argument("--affinity", default="adaptive", choices=["adaptive", "gaussian", "local", "reciprocal"],
+                     help="adaptive (default): Gaussians with one width and with a width per face, keeping "
+                          "the segmentation that cuts along concave creases; or one of them; or the paper's "
+                          "reciprocal")
     seg.add_argument("--sigma", type=_positive, help="Gaussian width (default half the mean distance)")
     seg.add_argument("--delta", type=_non_negative, default=0.03, help="geodesic weight (default 0.03)")
     seg.add_argument("--eta", type=_non_negative, default=0.15, help="convex-edge angular weight (0.15)")

@@ -225,7 +225,7 @@ def add_evaluate_parser(commands: argparse._SubParsersAction) -> None:
     ev.add_argument("--models", help="comma-separated model ids (default all)")
     ev.add_argument("--method", default="nmf", choices=["nmf", "spectral"])
     ev.add_argument("--resolution", default="multires", choices=["multires", "full"])
-    ev.add_argument("--affinity", default="gaussian", choices=["gaussian", "reciprocal", "local"])
+    ev.add_argument("--affinity", default="adaptive", choices=["adaptive", "gaussian", "local", "reciprocal"])
     ev.add_argument("-k", default="protocol", choices=["protocol", "auto"],
                     help="protocol: one run per human segment count (default); auto: the method picks k")
     ev.add_argument("--seed", type=int, default=0)

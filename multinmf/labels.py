@@ -14,7 +14,7 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components
 
-from .graph import DualGraph
+from .graph import DualGraph, local_distances
 from .mesh import Mesh
 
 
@@ -28,6 +28,33 @@ def shared_edge_lengths(mesh: Mesh, graph: DualGraph) -> np.ndarray:
     a, b = graph.edge_vertices.T
     d = mesh.vertices[a] - mesh.vertices[b]
     return np.sqrt(np.einsum("ij,ij->i", d, d))
+
+
+def cut_concavity(labels: np.ndarray, mesh: Mesh, graph: DualGraph, eta: float = 0.15) -> float:
+    """How closely the cuts between regions follow concave creases (the minima rule).
+
+    Parameters
+    ----------
+    labels : (m,) int array
+    mesh, graph : Mesh, DualGraph
+    eta : float
+        Weight of convex edges relative to concave ones, as in the local distance.
+
+    Returns
+    -------
+    float
+        Mean angular term ``w (1 - cos θ)`` of the dual edges that separate two labels (``w`` = 1
+        on concave edges, ``eta`` on convex ones), weighted by edge length and divided by its
+        mean over all edges: dimensionless, higher for cuts along deeper concave creases, 0
+        without cuts.
+    """
+    i, j = graph.pairs.T
+    cut = np.asarray(labels)[i] != np.asarray(labels)[j]
+    if not cut.any():
+        return 0.0
+    strength = local_distances(mesh, graph, delta=0.0, eta=eta)[cut]
+    length = shared_edge_lengths(mesh, graph)[cut]
+    return float(np.dot(strength, length) / length.sum()) if length.sum() > 0 else float(strength.mean())
 
 
 def split_disconnected(labels: np.ndarray, graph: DualGraph) -> np.ndarray:

@@ -10,19 +10,19 @@ resolution is linear in the face count.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Callable
 
 import numpy as np
 from scipy.spatial import cKDTree
 
-from .affinity import Timer, prepare_affinity
+from .affinity import Timer, prepare_affinities
 from .graph import DualGraph, dual_graph
 from .labels import absorb_fragments, argmax_labels, finalize_labels
 from .mesh import Mesh, decimate
 from .refine import refine_boundaries
 from .errors import ParameterError
-from .segment import AUTO_K, Params, Segmentation, factorize, make_segmentation, resolve_k
+from .segment import AUTO_K, Params, Segmentation, best_factorization, make_segmentation, resolve_k
 
 #: A kept component is never decimated below this many faces.
 MIN_COMPONENT_FACES = 24
@@ -130,29 +130,34 @@ def segment_multires(mesh: Mesh, ks: list[int], params: Params, map_patches: Cal
         if k != AUTO_K and k > proxy.mesh.n_faces:
             raise ParameterError(f"n_segments={k} exceeds the {proxy.mesh.n_faces} faces of the proxy; "
                                  f"raise --proxy-faces")
-    problem = prepare_affinity(proxy.mesh, **params.affinity_options(), max_memory=params.max_memory,
-                               progress=params.progress)
-    shared = {**timer.seconds, **{f"proxy_{name}": s for name, s in problem.timings.items()}}
+    problems = prepare_affinities(proxy.mesh, **params.affinity_options(), max_memory=params.max_memory,
+                                  progress=params.progress)
+    shared = {**timer.seconds, **{f"proxy_{name}": s for name, s in problems[0].timings.items()}}
     info = {"proxy_faces": proxy.mesh.n_faces, "proxy_edge_length": proxy.edge_length}
-    return [_segment_k(mesh, graph, proxy, problem, k, params, shared, info, map_patches) for k in ks]
+    return [_segment_k(mesh, graph, proxy, problems, k, params, shared, info, map_patches) for k in ks]
 
 
-def _segment_k(mesh, graph, proxy, problem, k, params, shared_timings, info, map_patches) -> Segmentation:
+def _segment_k(mesh, graph, proxy, problems, k, params, shared_timings, info, map_patches) -> Segmentation:
     timer = Timer()
     with timer.stage("choose_k"):
-        k = resolve_k(problem, k)
+        k = resolve_k(problems[0], k)
+
+    def proxy_labels_of(problem, factors):
+        return absorb_fragments(argmax_labels(factors.memberships), problem.mesh, problem.graph,
+                                params.min_region_fraction)
+
     with timer.stage(params.method):
-        factors = factorize(problem, k, params)
+        problem, factors, proxy_labels = best_factorization(problems, k, params, proxy_labels_of)
+    info = {**info, "affinity": problem.kind}
     with timer.stage("projection"):
-        proxy_labels = absorb_fragments(argmax_labels(factors.memberships), proxy.mesh, problem.graph,
-                                        params.min_region_fraction)
         labels = proxy_labels[proxy.nearest]
         memberships = factors.memberships[:, proxy.nearest]
     band_faces = 0
     if params.refine and k > 1:
         with timer.stage("refine"):
+            patch_params = replace(params, affinity=problem.kind)  # patch NMF: the chosen affinity
             labels, memberships, band_faces = refine_boundaries(mesh, graph, labels, memberships, proxy.edge_length,
-                                                                params, map_patches)
+                                                                patch_params, map_patches)
     with timer.stage("labels"):
         labels = finalize_labels(labels, mesh, graph, split=params.split_regions,
                                  min_region_fraction=params.min_region_fraction)

@@ -18,9 +18,9 @@ import numpy as np
 
 from . import __version__
 from .affinity import (AFFINITIES, DEFAULT_MAX_MEMORY, AffinityProblem, Timer, parse_bytes,
-                       prepare_affinity)
+                       prepare_affinities)
 from .errors import ParameterError
-from .labels import argmax_labels, finalize_labels
+from .labels import argmax_labels, cut_concavity, finalize_labels, split_disconnected
 from .mesh import Mesh, as_mesh
 from .nmf import INITS, SOLVERS, sparse_nmf
 
@@ -38,7 +38,7 @@ class Params:
     method: str = "nmf"
     resolution: str = "multires"
     solver: str = "hals"
-    affinity: str = "gaussian"
+    affinity: str = "adaptive"
     sigma: float | None = None
     delta: float = 0.03
     eta: float = 0.15
@@ -135,6 +135,47 @@ def factorize(problem: AffinityProblem, k: int, params: Params) -> Factorization
     return Factorization(result.memberships, result.W.astype(np.float32), result.objective, result.n_iter)
 
 
+def best_factorization(problems: Sequence[AffinityProblem], k: int, params: Params,
+                       labels_of: Callable[[AffinityProblem, Factorization], np.ndarray],
+                       ) -> tuple[AffinityProblem, Factorization, np.ndarray]:
+    """Factorise every candidate affinity of a mesh and keep the best.
+
+    With several candidates (``affinity="adaptive"``), the best has the highest
+    :func:`segmentation_score`: neither Gaussian width suits every shape, and a width that does
+    not suit a shape shows as cuts across smooth surface or as parts that never appear.
+
+    Parameters
+    ----------
+    problems : sequence of AffinityProblem
+        Candidates on the same mesh (from :func:`multinmf.affinity.prepare_affinities`).
+    k : int
+    params : Params
+    labels_of : callable
+        ``labels_of(problem, factors) -> (m,) int array``: the labels that are scored.
+
+    Returns
+    -------
+    (problem, factors, labels) of the chosen candidate
+    """
+    best = None
+    for problem in problems:
+        factors = factorize(problem, k, params)
+        labels = labels_of(problem, factors)
+        score = segmentation_score(labels, problem, k, params.eta) if len(problems) > 1 else 0.0
+        if best is None or score > best[0]:
+            best = (score, problem, factors, labels)
+    return best[1], best[2], best[3]
+
+
+def segmentation_score(labels: np.ndarray, problem: AffinityProblem, k: int, eta: float) -> float:
+    """Unsupervised quality of labels on ``problem.mesh``: how well the cuts follow concave creases
+    (:func:`multinmf.labels.cut_concavity`, the minima rule), times ``min(1, regions / k)`` so
+    that a segmentation with fewer connected regions than the k parts asked for (a factor that
+    took the whole shape) loses in proportion."""
+    n_regions = int(split_disconnected(labels, problem.graph).max()) + 1 if len(labels) else 0
+    return cut_concavity(labels, problem.mesh, problem.graph, eta) * min(1.0, n_regions / k)
+
+
 @dataclass(frozen=True, eq=False)
 class Segmentation:
     """Result of segmenting one mesh with one ``k``.
@@ -222,27 +263,31 @@ def segment_many(mesh_or_vertices: Any, F: Any = None, n_segments: Sequence[int]
         from .multires import segment_multires
 
         return segment_multires(mesh, ks, options, map_patches=map_patches)
-    problem = prepare_affinity(mesh, **options.affinity_options(), max_memory=options.max_memory,
-                               progress=options.progress)
-    return [_segment_full(problem, k, options) for k in ks]
+    problems = prepare_affinities(mesh, **options.affinity_options(), max_memory=options.max_memory,
+                                  progress=options.progress)
+    return [_segment_full(problems, k, options) for k in ks]
 
 
-def segment_problem(problem: AffinityProblem, n_segments: int, **params: Any) -> Segmentation:
+def segment_problem(problem: AffinityProblem | Sequence[AffinityProblem], n_segments: int,
+                    **params: Any) -> Segmentation:
     """Segment a mesh whose affinity is already prepared (full resolution).
 
     Sweeps over k, seeds or NMF options reuse the distances this way.
 
     Parameters
     ----------
-    problem : AffinityProblem
-        From :func:`multinmf.affinity.prepare_affinity`.
+    problem : AffinityProblem or sequence of AffinityProblem
+        From :func:`multinmf.affinity.prepare_affinity`, or the candidates of
+        :func:`multinmf.affinity.prepare_affinities` (the best is kept, see
+        :func:`best_factorization`).
     n_segments : int
     **params
         Parameters of :class:`NMFSegmenter` that act after the affinity (method, solver, sparsity,
         mu, init, max_iter, tol, seed, split_regions, min_region_fraction).
     """
     options = _make_params({**params, "resolution": "full"})
-    return _segment_full(problem, check_k(n_segments, problem.mesh.n_faces), options)
+    problems = [problem] if isinstance(problem, AffinityProblem) else list(problem)
+    return _segment_full(problems, check_k(n_segments, problems[0].mesh.n_faces), options)
 
 
 def resolve_k(problem: AffinityProblem, k: int | str) -> int:
@@ -254,18 +299,19 @@ def resolve_k(problem: AffinityProblem, k: int | str) -> int:
     return eigengap_k(problem.affinity, k_max=min(AUTO_K_MAX, problem.mesh.n_faces - 1))
 
 
-def _segment_full(problem: AffinityProblem, k: int | str, params: Params) -> Segmentation:
+def _segment_full(problems: list[AffinityProblem], k: int | str, params: Params) -> Segmentation:
     timer = Timer()
     with timer.stage("choose_k"):
-        k = resolve_k(problem, k)
+        k = resolve_k(problems[0], k)
+
+    def final_labels(problem: AffinityProblem, factors: Factorization) -> np.ndarray:
+        return finalize_labels(argmax_labels(factors.memberships), problem.mesh, problem.graph,
+                               split=params.split_regions, min_region_fraction=params.min_region_fraction)
+
     with timer.stage(params.method):
-        factors = factorize(problem, k, params)
-    with timer.stage("labels"):
-        labels = finalize_labels(argmax_labels(factors.memberships), problem.mesh, problem.graph,
-                                 split=params.split_regions,
-                                 min_region_fraction=params.min_region_fraction)
+        problem, factors, labels = best_factorization(problems, k, params, final_labels)
     return make_segmentation(problem.mesh, labels, factors, k, {**problem.timings, **timer.seconds},
-                             params)
+                             params, info={"affinity": problem.kind})
 
 
 def make_segmentation(mesh: Mesh, labels: np.ndarray, factors: Factorization, k: int,
@@ -317,10 +363,14 @@ class NMFSegmenter:
         ``full`` builds a dense (m, m) matrix of the whole mesh and is bounded by ``max_memory``.
     solver : {"hals", "anls"}, default "hals"
         ``hals`` is the fast hierarchical ALS; ``anls`` the paper's alternating NNLS.
-    affinity : {"gaussian", "reciprocal", "local"}, default "gaussian"
-        ``exp(-G^2 / 2 sigma^2)`` or the paper's ``1 / G``.
+    affinity : {"adaptive", "gaussian", "local", "reciprocal"}, default "adaptive"
+        ``gaussian``: ``exp(-G^2 / 2 sigma^2)``; ``local``: a Gaussian with one width per face
+        (``sigma_i`` = half the mean distance from face i); ``adaptive``: both, keeping the
+        segmentation whose cuts follow concave creases best (:func:`best_factorization`);
+        ``reciprocal``: the paper's ``1 / G``.
     sigma : float, optional
-        Gaussian width in distance units (default half the mean distance).
+        Width of the single-width Gaussian in distance units (default half the mean distance);
+        ignored by ``local``.
     delta : float, default 0.03
         Weight of the geodesic term in the local distance (the rest is angular).
     eta : float, default 0.15
@@ -380,7 +430,7 @@ class NMFSegmenter:
     """
 
     def __init__(self, n_segments: int = 5, *, method: str = "nmf", resolution: str = "multires",
-                 solver: str = "hals", affinity: str = "gaussian", sigma: float | None = None,
+                 solver: str = "hals", affinity: str = "adaptive", sigma: float | None = None,
                  delta: float = 0.03, eta: float = 0.15, area_weighted: bool = False,
                  sparsity: float | None = None,
                  mu: float | None = None, init: str = "nndsvd", n_init: int = 1, max_iter: int | None = None,

@@ -33,7 +33,7 @@ from multinmf.nmf import (
     objective,
     sparse_nmf,
 )
-from multinmf.segment import prepare_affinity
+from multinmf.affinity import prepare_affinity
 
 SHAPES = ("table", "starfish", "hand")
 MESH_FACES = 500

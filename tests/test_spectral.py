@@ -10,7 +10,7 @@ from threadpoolctl import threadpool_limits
 from multinmf import datasets, spectral
 from multinmf.mesh import as_mesh
 from multinmf.metrics import compare
-from multinmf.segment import prepare_affinity
+from multinmf.affinity import prepare_affinity
 from multinmf.spectral import eigengap_k, spectral_segmentation
 
 # Rand index errors measured at 1500 faces (equal for seeds 0-3): table 0.0072, starfish 0.0442,
