@@ -44,6 +44,7 @@ bench: install
 evaluate: install
 	$(BIN)/multinmf evaluate --psb $(MULTINMF_DATA)/psb --method nmf --out experiments/results/evaluate_nmf
 	$(BIN)/multinmf evaluate --psb $(MULTINMF_DATA)/psb --method spectral --out experiments/results/evaluate_spectral
+	$(BIN)/multinmf evaluate --psb $(MULTINMF_DATA)/psb --method spectral --affinity gaussian --out experiments/results/evaluate_spectral_gaussian
 	$(BIN)/multinmf evaluate --psb $(MULTINMF_DATA)/psb --method nmf -k auto --out experiments/results/evaluate_nmf_auto
 
 experiments: install

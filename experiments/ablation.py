@@ -30,16 +30,16 @@ from multinmf.evaluate import discover, evaluate_model, human_table, mean_scores
 
 #: name -> (what changes, parameters given to the pipeline)
 VARIANTS: dict[str, tuple[str, dict]] = {
-    "default": ("the default pipeline", {}),
+    "default": ("the default pipeline (adaptive affinity)", {}),
+    "gaussian": ("one Gaussian width σ = ½ mean distance only (no adaptive choice)", {"affinity": "gaussian"}),
+    "local": ("a Gaussian width per face only, σ_i = ½ mean distance from face i", {"affinity": "local"}),
     "reciprocal": ("reciprocal affinity 1/d (the paper's) instead of Gaussian", {"affinity": "reciprocal"}),
-    "local": ("Gaussian with a width per face, σ_i = ½ mean distance from face i", {"affinity": "local"}),
     "delta=0.1": ("geodesic weight δ 0.03 → 0.1", {"delta": 0.1}),
     "eta=1": ("no concavity weighting: convex weight η 0.15 → 1", {"eta": 1.0}),
     "area": ("area-weighted affinity a_i K_ij a_j", {"area_weighted": True}),
     "sparsity=0": ("no L1 sparsity on H (λ = 0)", {"sparsity": 0.0}),
     "init=kmeans": ("k-means++ seeded k-means initialisation", {"init": "kmeans"}),
     "n_init=3": ("3 NMF runs (NNDSVD + 2 random), lowest objective kept", {"n_init": 3}),
-    "kmeans,n_init=3": ("3 k-means++ initialised runs, lowest objective kept", {"init": "kmeans", "n_init": 3}),
     "no-refine": ("plain projection, no graph cut", {"refine": False}),
     "patch-nmf": ("patch-local NMF before the graph cut", {"patch_nmf": True}),
     "smoothing=3": ("graph-cut λ 1 → 3", {"smoothing": 3.0}),

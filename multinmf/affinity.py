@@ -211,7 +211,7 @@ def check_memory(n_faces: int, max_memory: int | str = DEFAULT_MAX_MEMORY, copie
     """Refuse the full-resolution method when its estimated memory exceeds the budget
     (``copies``: dense affinities kept at once, 2 for ``affinity="adaptive"``)."""
     budget = parse_bytes(max_memory)
-    needed = copies * full_distance_bytes(n_faces)
+    needed = full_distance_bytes(n_faces) + (copies - 1) * 4 * n_faces**2  # float32 copies
     if needed > budget:
         raise MemoryBudgetError(
             f"{n_faces} faces need about {format_bytes(needed)} at full resolution "

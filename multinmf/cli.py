@@ -193,7 +193,7 @@ def run_segment(args: argparse.Namespace) -> int:
         if args.resolution == "full":  # the dense matrix is the binding limit: refuse from the header
             declared = declared_face_count(args.input)
             if declared is not None:
-                check_memory(declared, args.max_memory)
+                check_memory(declared, args.max_memory, copies=2 if args.affinity == "adaptive" else 1)
         start = time.perf_counter()
         mesh = load_mesh(args.input, max_faces=max_faces)
         load_seconds = time.perf_counter() - start

@@ -74,7 +74,7 @@ def test_adaptive_shares_the_distances_and_matches_each_kind():
 def test_adaptive_budget_counts_both_matrices():
     shape = datasets.make("starfish", 800)
     mesh = as_mesh(shape.vertices, shape.faces)
-    budget = int(1.5 * full_distance_bytes(mesh.n_faces))
+    budget = full_distance_bytes(mesh.n_faces) + 2 * mesh.n_faces**2
     prepare_affinity(mesh, affinity="gaussian", max_memory=budget)
     with pytest.raises(MemoryBudgetError):
         prepare_affinities(mesh, affinity="adaptive", max_memory=budget)
