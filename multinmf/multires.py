@@ -148,7 +148,7 @@ def _segment_k(mesh, graph, proxy, problems, k, params, shared_timings, info, ma
 
     with timer.stage(params.method):
         problem, factors, proxy_labels = best_factorization(problems, k, params, proxy_labels_of)
-    info = {**info, "affinity": problem.kind}
+    info = {**info, "chosen_affinity": problem.kind}
     with timer.stage("projection"):
         labels = proxy_labels[proxy.nearest]
         memberships = factors.memberships[:, proxy.nearest]

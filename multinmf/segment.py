@@ -311,7 +311,7 @@ def _segment_full(problems: list[AffinityProblem], k: int | str, params: Params)
     with timer.stage(params.method):
         problem, factors, labels = best_factorization(problems, k, params, final_labels)
     return make_segmentation(problem.mesh, labels, factors, k, {**problem.timings, **timer.seconds},
-                             params, info={"affinity": problem.kind})
+                             params, info={"chosen_affinity": problem.kind})
 
 
 def make_segmentation(mesh: Mesh, labels: np.ndarray, factors: Factorization, k: int,

@@ -88,7 +88,7 @@ def test_adaptive_labels_are_those_of_the_chosen_kind(resolution):
     options = dict(resolution=resolution, proxy_faces=1500)
     adaptive = segment(shape.vertices, shape.faces, shape.n_parts, **options)
     assert adaptive.params["affinity"] == "adaptive"
-    chosen = adaptive.info["affinity"]
+    chosen = adaptive.info["chosen_affinity"]
     assert chosen in ADAPTIVE
     single = segment(shape.vertices, shape.faces, shape.n_parts, affinity=chosen, **options)
     assert np.array_equal(adaptive.labels, single.labels)
