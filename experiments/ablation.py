@@ -44,7 +44,7 @@ VARIANTS: dict[str, tuple[str, dict]] = {
     "patch-nmf": ("patch-local NMF before the graph cut", {"patch_nmf": True}),
     "smoothing=3": ("graph-cut λ 1 → 3", {"smoothing": 3.0}),
     "proxy=5000": ("proxy of 5000 faces (default 3000)", {"proxy_faces": 5000}),
-    "spectral": ("spectral baseline (Liu & Zhang), same proxy and refinement", {"method": "spectral"}),
+    "spectral": ("spectral clustering instead of NMF (same adaptive affinity, proxy and refinement)", {"method": "spectral"}),
 }
 
 
