@@ -35,6 +35,7 @@ VARIANTS: dict[str, tuple[str, dict]] = {
     "local": ("a Gaussian width per face only, σ_i = ½ mean distance from face i", {"affinity": "local"}),
     "reciprocal": ("reciprocal affinity 1/d (the paper's) instead of Gaussian", {"affinity": "reciprocal"}),
     "delta=0.1": ("geodesic weight δ 0.03 → 0.1", {"delta": 0.1}),
+    "cosine": ("the paper's angular term 1 − cos θ instead of the dihedral angle θ", {"angular": "cosine"}),
     "eta=1": ("no concavity weighting: convex weight η 0.15 → 1", {"eta": 1.0}),
     "area": ("area-weighted affinity a_i K_ij a_j", {"area_weighted": True}),
     "sparsity=0": ("no L1 sparsity on H (λ = 0)", {"sparsity": 0.0}),

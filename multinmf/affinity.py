@@ -226,6 +226,7 @@ def prepare_affinity(
     affinity: str = "gaussian",
     delta: float = 0.03,
     eta: float = 0.15,
+    angular: str = "angle",
     sigma: float | None = None,
     area_weighted: bool = False,
     max_memory: int | str = DEFAULT_MAX_MEMORY,
@@ -233,7 +234,8 @@ def prepare_affinity(
 ) -> AffinityProblem:
     """Dual graph, distances and affinity of ``mesh`` (everything that does not depend on k).
 
-    With ``area_weighted`` the affinity becomes ``a_i K_ij a_j`` (``a``: face areas over their
+    ``delta``, ``eta`` and ``angular`` define the local distance
+    (:func:`multinmf.graph.local_distances`). With ``area_weighted`` the affinity becomes ``a_i K_ij a_j`` (``a``: face areas over their
     mean), so that the Markov matrix ``S_ij = K_ij a_j / sum_l K_il a_l`` averages over the
     surface rather than over faces, whatever the triangulation's density (the paper's
     suggestion for meshes with uneven triangles). ``affinity`` is one of :data:`KERNELS`; for
@@ -246,7 +248,7 @@ def prepare_affinity(
     """
     if affinity not in KERNELS:
         raise ParameterError(f"affinity must be one of {KERNELS}, got {affinity!r}")
-    [problem] = prepare_affinities(mesh, affinity=affinity, delta=delta, eta=eta, sigma=sigma,
+    [problem] = prepare_affinities(mesh, affinity=affinity, delta=delta, eta=eta, angular=angular, sigma=sigma,
                                    area_weighted=area_weighted, max_memory=max_memory, progress=progress)
     return problem
 
@@ -257,6 +259,7 @@ def prepare_affinities(
     affinity: str = "gaussian",
     delta: float = 0.03,
     eta: float = 0.15,
+    angular: str = "angle",
     sigma: float | None = None,
     area_weighted: bool = False,
     max_memory: int | str = DEFAULT_MAX_MEMORY,
@@ -277,7 +280,7 @@ def prepare_affinities(
     timer = Timer()
     with timer.stage("graph"):
         graph = dual_graph(mesh)
-        weights = local_distances(mesh, graph, delta=delta, eta=eta)
+        weights = local_distances(mesh, graph, delta=delta, eta=eta, angular=angular)
     with timer.stage("distances"), _progress_bar(mesh.n_faces, "distances", progress) as bar:
         G = geodesic_distances(graph, weights, progress=bar.update)
     problems = []

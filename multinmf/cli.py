@@ -85,6 +85,8 @@ def build_parser() -> argparse.ArgumentParser:
     seg.add_argument("--sigma", type=_positive, help="Gaussian width (default half the mean distance)")
     seg.add_argument("--delta", type=_non_negative, default=0.03, help="geodesic weight (default 0.03)")
     seg.add_argument("--eta", type=_non_negative, default=0.15, help="convex-edge angular weight (0.15)")
+    seg.add_argument("--angular", default="angle", choices=["angle", "cosine"],
+                     help="angular distance term: the dihedral angle (default), or the paper's 1 - cos")
     seg.add_argument("--area-weighted", action="store_true",
                      help="weight the affinity by face areas (for uneven triangulations)")
     seg.add_argument("--sparsity", type=_non_negative, help="L1 penalty λ on memberships")
@@ -177,7 +179,7 @@ def run_segment(args: argparse.Namespace) -> int:
     log = (lambda msg: None) if args.quiet else (lambda msg: print(msg, file=sys.stderr))
     params = dict(method=args.method, resolution=args.resolution, solver=args.solver,
                   affinity=args.affinity, sigma=args.sigma, delta=args.delta, eta=args.eta,
-                  area_weighted=args.area_weighted,
+                  angular=args.angular, area_weighted=args.area_weighted,
                   sparsity=args.sparsity, mu=args.mu, init=args.init, n_init=args.n_init,
                   proxy_faces=args.proxy_faces,
                   refine=args.refine, patch_nmf=args.patch_nmf, smoothing=args.smoothing, patch_faces=args.patch_faces,

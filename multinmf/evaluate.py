@@ -226,6 +226,8 @@ def add_evaluate_parser(commands: argparse._SubParsersAction) -> None:
     ev.add_argument("--method", default="nmf", choices=["nmf", "spectral"])
     ev.add_argument("--resolution", default="multires", choices=["multires", "full"])
     ev.add_argument("--affinity", default="adaptive", choices=["adaptive", "gaussian", "local", "reciprocal"])
+    ev.add_argument("--angular", default="angle", choices=["angle", "cosine"],
+                    help="angular distance term: dihedral angle (default) or the paper's 1 - cos")
     ev.add_argument("-k", default="protocol", choices=["protocol", "auto"],
                     help="protocol: one run per human segment count (default); auto: the method picks k")
     ev.add_argument("--seed", type=int, default=0)
@@ -239,7 +241,7 @@ def run_evaluate(args: argparse.Namespace) -> int:
     models = discover(args.psb, None if args.models is None else args.models.split(","))
     args.out.mkdir(parents=True, exist_ok=True)
     run = segmenter(args.k, method=args.method, resolution=args.resolution, affinity=args.affinity,
-                    seed=args.seed)
+                    angular=args.angular, seed=args.seed)
     rows = []
     for model in tqdm(models, desc="models", unit="model", disable=args.quiet, file=sys.stderr):
         try:
@@ -248,7 +250,8 @@ def run_evaluate(args: argparse.Namespace) -> int:
             rows.append({"id": model.id, "category": model.category, "error": str(err).replace("\t", " ")})
     cache = Path(os.environ.get("MULTINMF_CACHE", Path.home() / ".cache" / "multinmf"))
     human = human_table(models, cache)
-    title = f"{args.method}, {args.resolution}, {args.affinity} affinity, k = {args.k}, seed {args.seed}"
+    title = (f"{args.method}, {args.resolution}, {args.affinity} affinity, {args.angular} angular term, "
+             f"k = {args.k}, seed {args.seed}")
     summary = summarise(rows, human, title, chosen_k=args.k == "auto")
     write_per_model(args.out / "per_model.tsv", rows)
     with atomic_open(args.out / "summary.md") as handle:

@@ -5,7 +5,14 @@ The local distance between two faces that share an edge mixes a geodesic and an 
 
     d_ij = delta * geod_ij / mean(geod) + (1 - delta) * ang_ij / mean(ang)
     geod_ij = |c_i - m_e| + |m_e - c_j|      (centroid -> shared-edge midpoint -> centroid)
-    ang_ij  = eta_ij * (1 - n_i . n_j)       eta = 1 on concave edges, ``eta`` on convex ones
+    ang_ij  = eta_ij * theta_ij              eta = 1 on concave edges, ``eta`` on convex ones
+
+``theta_ij`` is the dihedral angle between the face normals (``angular="angle"``, the default).
+Katz & Tal's ``1 - cos theta_ij`` (``angular="cosine"``, the paper's choice) is about
+``theta^2 / 2``: refining a smoothly curved surface n times divides it by about n^2 per edge, so
+the summed bend along a path fades with the resolution while sharp creases keep their weight,
+and the same shape gets different distances at different face counts. The angle sums to the
+total turning of the path whatever the triangulation.
 """
 
 from __future__ import annotations
@@ -18,11 +25,14 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components, dijkstra
 
+from .errors import ParameterError
 from .mesh import Mesh
 
 #: Local distances are floored at this fraction of their mean: scipy's graph routines treat a
 #: zero weight as a missing edge.
 _MIN_RELATIVE_DISTANCE = 1e-6
+#: Angular terms of the local distance (see the module docstring).
+ANGULAR_TERMS = ("angle", "cosine")
 
 
 @dataclass(frozen=True, eq=False)
@@ -148,7 +158,7 @@ def dual_graph(mesh: Mesh) -> DualGraph:
 
 
 def local_distances(
-    mesh: Mesh, graph: DualGraph, delta: float = 0.03, eta: float = 0.15
+    mesh: Mesh, graph: DualGraph, delta: float = 0.03, eta: float = 0.15, angular: str = "angle"
 ) -> np.ndarray:
     """Local distance of every dual-graph edge.
 
@@ -160,12 +170,16 @@ def local_distances(
         Weight of the geodesic term, in [0, 1] (default 0.03).
     eta : float
         Weight of the angular term on convex edges (concave edges weigh 1), default 0.15.
+    angular : {"angle", "cosine"}
+        Angular term: the dihedral angle θ in radians, or ``1 - cos θ`` (see the module docstring).
 
     Returns
     -------
     (e,) float64 array
         Dimensionless distances (each term is divided by its mean), strictly positive.
     """
+    if angular not in ANGULAR_TERMS:
+        raise ParameterError(f"angular must be one of {', '.join(ANGULAR_TERMS)}; got {angular!r}")
     if len(graph.pairs) == 0:
         return np.zeros(0)
     i, j = graph.pairs.T
@@ -173,7 +187,9 @@ def local_distances(
     midpoint = 0.5 * (mesh.vertices[graph.edge_vertices[:, 0]] + mesh.vertices[graph.edge_vertices[:, 1]])
     geod = np.linalg.norm(c[i] - midpoint, axis=1) + np.linalg.norm(midpoint - c[j], axis=1)
     concave = np.einsum("ij,ij->i", c[j] - c[i], n[i] - n[j]) > 0
-    ang = np.where(concave, 1.0, eta) * (1.0 - np.einsum("ij,ij->i", n[i], n[j]))
+    cosine = np.einsum("ij,ij->i", n[i], n[j])
+    bend = np.arccos(np.clip(cosine, -1.0, 1.0)) if angular == "angle" else 1.0 - cosine
+    ang = np.where(concave, 1.0, eta) * bend
     dist = delta * _normalised(geod) + (1.0 - delta) * _normalised(ang)
     mean = dist.mean()
     return np.maximum(dist, _MIN_RELATIVE_DISTANCE * (mean if mean > 0 else 1.0))

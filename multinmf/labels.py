@@ -30,7 +30,8 @@ def shared_edge_lengths(mesh: Mesh, graph: DualGraph) -> np.ndarray:
     return np.sqrt(np.einsum("ij,ij->i", d, d))
 
 
-def cut_concavity(labels: np.ndarray, mesh: Mesh, graph: DualGraph, eta: float = 0.15) -> float:
+def cut_concavity(labels: np.ndarray, mesh: Mesh, graph: DualGraph, eta: float = 0.15,
+                  angular: str = "angle") -> float:
     """How closely the cuts between regions follow concave creases (the minima rule).
 
     Parameters
@@ -39,11 +40,13 @@ def cut_concavity(labels: np.ndarray, mesh: Mesh, graph: DualGraph, eta: float =
     mesh, graph : Mesh, DualGraph
     eta : float
         Weight of convex edges relative to concave ones, as in the local distance.
+    angular : {"angle", "cosine"}
+        The angular term ``b(θ)``, as in the local distance.
 
     Returns
     -------
     float
-        Mean angular term ``w (1 - cos θ)`` of the dual edges that separate two labels (``w`` = 1
+        Mean angular term ``w b(θ)`` of the dual edges that separate two labels (``w`` = 1
         on concave edges, ``eta`` on convex ones), weighted by edge length and divided by its
         mean over all edges: dimensionless, higher for cuts along deeper concave creases, 0
         without cuts.
@@ -52,7 +55,7 @@ def cut_concavity(labels: np.ndarray, mesh: Mesh, graph: DualGraph, eta: float =
     cut = np.asarray(labels)[i] != np.asarray(labels)[j]
     if not cut.any():
         return 0.0
-    strength = local_distances(mesh, graph, delta=0.0, eta=eta)[cut]
+    strength = local_distances(mesh, graph, delta=0.0, eta=eta, angular=angular)[cut]
     length = shared_edge_lengths(mesh, graph)[cut]
     return float(np.dot(strength, length) / length.sum()) if length.sum() > 0 else float(strength.mean())
 

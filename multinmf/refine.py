@@ -75,7 +75,7 @@ def solve_patch(patch: PatchProblem) -> np.ndarray:
         return patch.memberships
     to_patch = cKDTree(centroids).query(sub.face_centroids)[1]
     H0 = normalize_memberships(patch.memberships[:, to_patch]).astype(np.float64)
-    affinity_keys = ("affinity", "sigma", "delta", "eta", "area_weighted")
+    affinity_keys = ("affinity", "sigma", "delta", "eta", "angular", "area_weighted")
     problem = prepare_affinity(sub, **{key: options.pop(key) for key in affinity_keys})
     result = sparse_nmf(problem.affinity, r, row_scale=problem.row_scale, symmetric=True,
                         init=(H0.T.copy(), H0), **options)
@@ -205,7 +205,7 @@ def _patch_nmf(mesh, graph, labels, memberships, band, scale, params, map_patche
     context = boundary_band(mesh, graph, labels, PATCH_CONTEXT * params.band_width * scale)
     patch = band_patches(mesh, graph, context, PATCH_CELL_EDGES * scale)
     options = dict(affinity=params.affinity, sigma=None, delta=params.delta, eta=params.eta,
-                   area_weighted=params.area_weighted,
+                   angular=params.angular, area_weighted=params.area_weighted,
                    solver=params.solver, seed=params.seed, patch_faces=params.patch_faces)
     jobs = list(patch_problems(mesh, labels, memberships, patch, options))
     for (faces, present, _), refined in zip(jobs, map_patches(solve_patch, [job[2] for job in jobs])):

@@ -20,6 +20,7 @@ from . import __version__
 from .affinity import (AFFINITIES, DEFAULT_MAX_MEMORY, AffinityProblem, Timer, parse_bytes,
                        prepare_affinities)
 from .errors import ParameterError
+from .graph import ANGULAR_TERMS
 from .labels import argmax_labels, cut_concavity, finalize_labels, split_disconnected
 from .mesh import Mesh, as_mesh
 from .nmf import INITS, SOLVERS, sparse_nmf
@@ -42,6 +43,7 @@ class Params:
     sigma: float | None = None
     delta: float = 0.03
     eta: float = 0.15
+    angular: str = "angle"
     area_weighted: bool = False
     sparsity: float | None = None
     mu: float | None = None
@@ -66,6 +68,7 @@ class Params:
         _check_choice("resolution", self.resolution, RESOLUTIONS)
         _check_choice("solver", self.solver, SOLVERS)
         _check_choice("affinity", self.affinity, AFFINITIES)
+        _check_choice("angular", self.angular, ANGULAR_TERMS)
         _check_choice("init", self.init, INITS)
         for name in ("delta", "eta", "min_region_fraction", "smoothing", "band_width"):
             _check_non_negative(name, getattr(self, name))
@@ -86,7 +89,7 @@ class Params:
 
     def affinity_options(self) -> dict[str, Any]:
         return dict(affinity=self.affinity, sigma=self.sigma, delta=self.delta, eta=self.eta,
-                    area_weighted=self.area_weighted)
+                    angular=self.angular, area_weighted=self.area_weighted)
 
     def to_json(self) -> dict[str, Any]:
         return {key: value for key, value in dataclasses.asdict(self).items() if key != "progress"}
@@ -161,19 +164,21 @@ def best_factorization(problems: Sequence[AffinityProblem], k: int, params: Para
     for problem in problems:
         factors = factorize(problem, k, params)
         labels = labels_of(problem, factors)
-        score = segmentation_score(labels, problem, k, params.eta) if len(problems) > 1 else 0.0
+        score = (segmentation_score(labels, problem, k, params.eta, params.angular)
+                 if len(problems) > 1 else 0.0)
         if best is None or score > best[0]:
             best = (score, problem, factors, labels)
     return best[1], best[2], best[3]
 
 
-def segmentation_score(labels: np.ndarray, problem: AffinityProblem, k: int, eta: float) -> float:
+def segmentation_score(labels: np.ndarray, problem: AffinityProblem, k: int, eta: float,
+                       angular: str = "angle") -> float:
     """Unsupervised quality of labels on ``problem.mesh``: how well the cuts follow concave creases
     (:func:`multinmf.labels.cut_concavity`, the minima rule), times ``min(1, regions / k)`` so
     that a segmentation with fewer connected regions than the k parts asked for (a factor that
     took the whole shape) loses in proportion."""
     n_regions = int(split_disconnected(labels, problem.graph).max()) + 1 if len(labels) else 0
-    return cut_concavity(labels, problem.mesh, problem.graph, eta) * min(1.0, n_regions / k)
+    return cut_concavity(labels, problem.mesh, problem.graph, eta, angular) * min(1.0, n_regions / k)
 
 
 @dataclass(frozen=True, eq=False)
@@ -375,6 +380,10 @@ class NMFSegmenter:
         Weight of the geodesic term in the local distance (the rest is angular).
     eta : float, default 0.15
         Angular weight of convex edges (concave edges weigh 1).
+    angular : {"angle", "cosine"}, default "angle"
+        Angular term of the local distance: the dihedral angle θ between face normals, which
+        sums to the same bend at any face count, or the paper's ``1 - cos θ``, which fades as a
+        curved surface is refined (see :mod:`multinmf.graph`).
     area_weighted : bool, default False
         Weight the affinity by face areas (``a_i K_ij a_j``), so that uneven triangles do not
         bias the factorisation.
@@ -431,7 +440,7 @@ class NMFSegmenter:
 
     def __init__(self, n_segments: int = 5, *, method: str = "nmf", resolution: str = "multires",
                  solver: str = "hals", affinity: str = "adaptive", sigma: float | None = None,
-                 delta: float = 0.03, eta: float = 0.15, area_weighted: bool = False,
+                 delta: float = 0.03, eta: float = 0.15, angular: str = "angle", area_weighted: bool = False,
                  sparsity: float | None = None,
                  mu: float | None = None, init: str = "nndsvd", n_init: int = 1, max_iter: int | None = None,
                  tol: float | None = None, seed: int = 0, split_regions: bool = True,
@@ -447,6 +456,7 @@ class NMFSegmenter:
         self.sigma = sigma
         self.delta = delta
         self.eta = eta
+        self.angular = angular
         self.area_weighted = area_weighted
         self.sparsity = sparsity
         self.mu = mu

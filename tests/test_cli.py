@@ -37,6 +37,7 @@ def test_segment_writes_every_output(starfish, tmp_path, capsys):
     summary = json.loads((tmp_path / "out.json").read_text())
     assert summary["k"] == 6 and summary["params"]["seed"] == 0 and summary["version"]
     assert summary["params"]["affinity"] == "adaptive" and summary["chosen_affinity"] in ("gaussian", "local")
+    assert summary["params"]["angular"] == "angle"
     assert sum(summary["region_sizes"]) == 2000 and {"load", "nmf", "write"} <= set(summary["timings"])
     memberships = np.load(tmp_path / "h.npy")
     assert memberships.shape == (6, 2000) and memberships.dtype == np.float32

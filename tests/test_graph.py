@@ -34,6 +34,34 @@ def test_concave_edges_weigh_more_than_convex_ones():
     assert dist[0] / dist[1] == pytest.approx(1 / 0.15)
 
 
+def bent_strip(turns_deg: list[float]):
+    """A unit-wide strip extruded along x from a profile in the yz plane with unit segments, each
+    turning by the given angle from the previous one."""
+    heading = np.radians(np.r_[0.0, np.cumsum(turns_deg)])
+    profile = np.vstack([[0.0, 0.0], np.cumsum(np.stack([np.cos(heading), np.sin(heading)], 1), 0)])
+    n = len(profile)
+    V = np.vstack([np.c_[np.zeros(n), profile], np.c_[np.ones(n), profile]])
+    s = np.arange(n - 1)
+    F = np.vstack([np.stack([s, s + 1, s + n], 1), np.stack([s + 1, s + n + 1, s + n], 1)])
+    return from_arrays(V, F)
+
+
+@pytest.mark.parametrize("n", [3, 9, 27])
+def test_angle_term_sums_to_the_same_bend_at_any_resolution(n):
+    # A 90-degree crease, then a 90-degree arc made of n joints: with the dihedral angle the arc
+    # is as far across as the crease whatever n; with 1 - cos it fades like 1/n.
+    turns = [0.0, 90.0, 0.0] + [90.0 / n] * n + [0.0]
+    mesh = bent_strip(turns)
+    graph = dual_graph(mesh)
+    low, high = np.sort(graph.edge_vertices, axis=1).T
+    joint = high - low == len(turns) + 2  # the edge (p, p + n) at profile vertex p
+    turn_of_joint = np.array(turns)[low[joint] - 1]
+    for angular, expected in (("angle", 1.0), ("cosine", n * (1 - np.cos(np.pi / 2 / n)))):
+        bend = local_distances(mesh, graph, delta=0.0, angular=angular)[joint]
+        crease, arc = bend[turn_of_joint == 90.0].sum(), bend[turn_of_joint == 90.0 / n].sum()
+        assert arc / crease == pytest.approx(expected, rel=1e-6)
+
+
 def test_geodesic_term_goes_through_the_shared_edge_midpoint():
     mesh = hinge(0.0)
     dist = local_distances(mesh, dual_graph(mesh), delta=1.0)

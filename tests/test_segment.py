@@ -133,6 +133,7 @@ def test_memory_budget_refuses_full_resolution_with_a_clear_message():
     (dict(n_segments=2.5), "must be an integer"),
     (dict(n_segments=10**6), "exceeds the number of faces"),
     (dict(method="kmeans"), "method must be one of"),
+    (dict(angular="sine"), "angular must be one of"),
     (dict(delta=-1.0), "delta must be a non-negative"),
     (dict(sparsity=float("nan")), "sparsity must be a non-negative"),
     (dict(proxy_faces=10), "proxy_faces must be an integer >= 50"),
