@@ -235,10 +235,11 @@ def prepare_affinity(
     """Dual graph, distances and affinity of ``mesh`` (everything that does not depend on k).
 
     ``delta``, ``eta`` and ``angular`` define the local distance
-    (:func:`multinmf.graph.local_distances`). With ``area_weighted`` the affinity becomes ``a_i K_ij a_j`` (``a``: face areas over their
-    mean), so that the Markov matrix ``S_ij = K_ij a_j / sum_l K_il a_l`` averages over the
-    surface rather than over faces, whatever the triangulation's density (the paper's
-    suggestion for meshes with uneven triangles). ``affinity`` is one of :data:`KERNELS`; for
+    (:func:`multinmf.graph.local_distances`). With ``area_weighted`` the affinity becomes
+    ``a_i K_ij a_j`` (``a``: face areas over their mean), so that the Markov matrix
+    ``S_ij = K_ij a_j / sum_l K_il a_l`` averages over the surface rather than over faces,
+    whatever the triangulation's density (the paper's suggestion for meshes with uneven
+    triangles). ``affinity`` is one of :data:`KERNELS`; for
     ``"adaptive"`` use :func:`prepare_affinities`.
 
     Raises
@@ -248,8 +249,9 @@ def prepare_affinity(
     """
     if affinity not in KERNELS:
         raise ParameterError(f"affinity must be one of {KERNELS}, got {affinity!r}")
-    [problem] = prepare_affinities(mesh, affinity=affinity, delta=delta, eta=eta, angular=angular, sigma=sigma,
-                                   area_weighted=area_weighted, max_memory=max_memory, progress=progress)
+    [problem] = prepare_affinities(mesh, affinity=affinity, delta=delta, eta=eta, angular=angular,
+                                   sigma=sigma, area_weighted=area_weighted, max_memory=max_memory,
+                                   progress=progress)
     return problem
 
 
