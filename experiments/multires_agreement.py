@@ -4,7 +4,8 @@ On the PSB models small enough for the dense full-resolution method, k is the mo
 count among the model's human segmentations (ties -> smaller), and the mesh is segmented with
 ``resolution="full"`` and ``resolution="multires"`` (default parameters otherwise, seed 0).
 Reported per model: the Rand index between the two label sets, each one's benchmark Rand index
-error against the humans, and the seconds. Writes ``<out>/multires_agreement.md``.
+error against the humans, and the seconds. Writes ``<out>/multires_agreement.md``
+(``multires_agreement_<affinity>.md`` with ``--affinity``, to study one affinity kind).
 
 Targets (checked and stated in the output): mean agreement >= 0.95, and the multires benchmark
 RI error no worse than the full-resolution one by more than 0.01.
@@ -13,6 +14,7 @@ Usage::
 
     .venv/bin/python experiments/multires_agreement.py
     .venv/bin/python experiments/multires_agreement.py --models 341,243
+    .venv/bin/python experiments/multires_agreement.py --affinity local --no-control
 """
 
 from __future__ import annotations
@@ -23,6 +25,8 @@ from pathlib import Path
 
 import numpy as np
 
+from multinmf.affinity import AFFINITIES
+
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import common  # noqa: E402
 
@@ -32,7 +36,7 @@ AGREEMENT_TARGET = 0.95
 RI_TOLERANCE = 0.01
 
 
-def run_model(model: common.Model, control: bool = True) -> dict:
+def run_model(model: common.Model, control: bool = True, affinity: str = "adaptive") -> dict:
     from multinmf.metrics import compare
     from multinmf.segment import segment
 
@@ -42,7 +46,7 @@ def run_model(model: common.Model, control: bool = True) -> dict:
     labels = {}
     for resolution in ("full", "multires"):
         clock = common.Stopwatch()
-        result = segment(model.mesh, None, k, resolution=resolution, seed=SEED)
+        result = segment(model.mesh, None, k, resolution=resolution, affinity=affinity, seed=SEED)
         row[f"{resolution}_s"], row[f"{resolution}_cpu"] = clock(), clock.cpu()
         labels[resolution] = result.labels
         row[f"{resolution}_regions"] = result.n_regions
@@ -56,7 +60,8 @@ def run_model(model: common.Model, control: bool = True) -> dict:
         # Control: the multires pipeline with a proxy as large as the mesh (no decimation).
         # It isolates the effect of decimation from the rest of the pipeline (projection,
         # refinement, clean-up), which should then reproduce the full-resolution labels.
-        result = segment(mesh, None, k, resolution="multires", proxy_faces=mesh.n_faces, seed=SEED)
+        result = segment(mesh, None, k, resolution="multires", proxy_faces=mesh.n_faces,
+                         affinity=affinity, seed=SEED)
         row["control_agreement"] = 1.0 - compare(mesh.vertices, mesh.faces, result.labels,
                                                  labels["full"])["ri"]
         row["control_ri"] = common.score_against_humans(model, result.labels)["ri"]
@@ -68,7 +73,8 @@ def _nanmean(values) -> float:
     return float(np.mean(values)) if values else float("nan")
 
 
-def report(rows: list[dict], elapsed: float, snapshot: "common.CodeSnapshot | None" = None) -> str:
+def report(rows: list[dict], elapsed: float, snapshot: "common.CodeSnapshot | None" = None,
+           affinity: str = "adaptive") -> str:
     header = ["model", "category", "faces", "k", "regions full", "regions multires",
               "agreement (RI)", "RI err full", "RI err multires", "CD full", "CD multires",
               "s full", "s multires", "CPU s full", "CPU s multires",
@@ -117,7 +123,8 @@ def report(rows: list[dict], elapsed: float, snapshot: "common.CodeSnapshot | No
         "## Setup\n",
         f"Models {', '.join(str(r['id']) for r in rows)} (small enough for the dense "
         "full-resolution method). k = the most common segment count among the model's human "
-        f"segmentations (ties -> smaller). `segment(mesh, None, k, resolution=..., seed={SEED})` "
+        f"segmentations (ties -> smaller). `segment(mesh, None, k, resolution=..., "
+        f"affinity=\"{affinity}\", seed={SEED})` "
         "with default parameters otherwise (multires: proxy of about 3000 faces, graph-cut "
         "refinement). Agreement = 1 − `compare(V, F, multires, full)[\"ri\"]`, the Rand index "
         "between the two label sets (1 = identical partitions). RI err / CD: mean over the "
@@ -139,6 +146,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--no-control", action="store_true",
                         help="skip the control run (multires without decimation)")
     parser.add_argument("--threads", type=int, default=1, help="BLAS threads (default 1)")
+    parser.add_argument("--affinity", default="adaptive", choices=AFFINITIES,
+                        help="affinity of both runs (default: the pipeline's, adaptive)")
     args = parser.parse_args(argv)
 
     models = common.list_models(common.parse_ids(args.models) or list(DEFAULT_MODELS))
@@ -147,7 +156,7 @@ def main(argv: list[str] | None = None) -> int:
     clock = common.Stopwatch()
     rows = []
     for i, model in enumerate(models, 1):
-        row = run_model(model, control=not args.no_control)
+        row = run_model(model, control=not args.no_control, affinity=args.affinity)
         rows.append(row)
         model.release()
         common.log(f"[{i}/{len(models)}] model {model.id} ({row['faces']} faces, k={row['k']}): "
@@ -155,7 +164,8 @@ def main(argv: list[str] | None = None) -> int:
                    f"multires {row['multires_ri']:.3f}; control agreement "
                    f"{row['control_agreement']:.3f}; {row['full_s']:.1f} s + "
                    f"{row['multires_s']:.1f} s; elapsed {clock() / 60:.1f} min")
-    path = common.write_markdown(args.out / "multires_agreement.md", report(rows, clock(), snapshot))
+    name = "multires_agreement" + ("" if args.affinity == "adaptive" else f"_{args.affinity}")
+    path = common.write_markdown(args.out / f"{name}.md", report(rows, clock(), snapshot, args.affinity))
     common.log(f"wrote {path}")
     return 0
 
