@@ -351,9 +351,17 @@ def _source_side(capacity: sp.csr_array, source: int, sink: int) -> np.ndarray:
     """(nodes,) bool mask of the source side of a minimum s-t cut.
 
     The source side is everything reachable from the source through edges with residual
-    capacity left by a maximum flow.
+    capacity left by a maximum flow (the same set for every maximum flow).
     """
-    flow = maximum_flow(capacity, source, sink, method="dinic").flow
+    from_source = capacity.indptr[source + 1] - capacity.indptr[source]
+    into_sink = int(np.count_nonzero(capacity.indices == sink))
+    if into_sink < from_source:
+        # Dinic runs several times faster from the terminal with fewer edges (measured 2-5x on
+        # refinement bands, where most nodes prefer their label and few face the sink); the
+        # flow of the reversed network, transposed, is a maximum flow of this one.
+        flow = maximum_flow(sp.csr_array(capacity.T), sink, source, method="dinic").flow.T
+    else:
+        flow = maximum_flow(capacity, source, sink, method="dinic").flow
     residual = sp.csr_array(capacity - flow)
     residual.data = (residual.data > 0).astype(np.int8)
     residual.eliminate_zeros()

@@ -199,3 +199,29 @@ def test_bad_input_raises_value_error(change, message):
 def test_potts_energy_validates_labels():
     with pytest.raises(ValueError, match="labels must lie"):
         potts_energy([0, 5, 0], GOOD["unary"], GOOD["edges"], GOOD["weights"])
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_min_cut_source_side_is_the_same_from_either_terminal(seed):
+    # _source_side runs the max-flow from whichever terminal has fewer edges; the source side
+    # (reachable from the source in the residual network) must not depend on that choice.
+    import scipy.sparse as sp
+    from scipy.sparse.csgraph import breadth_first_order, maximum_flow
+
+    from multinmf.graphcut import _source_side
+
+    rng = np.random.default_rng(seed)
+    n = 60
+    source, sink = n, n + 1
+    inner = sp.random(n, n, density=0.08, random_state=seed, data_rvs=lambda k: rng.integers(1, 50, k))
+    terminals = rng.random(n) < (0.8 if seed % 2 else 0.2)  # most nodes on the source, or the sink
+    rows = np.r_[inner.row, np.full(terminals.sum(), source), np.flatnonzero(~terminals)]
+    cols = np.r_[inner.col, np.flatnonzero(terminals), np.full((~terminals).sum(), sink)]
+    data = np.r_[inner.data, rng.integers(1, 100, n)].astype(np.int32)
+    capacity = sp.csr_array((data, (rows, cols)), shape=(n + 2, n + 2))
+    residual = sp.csr_array(capacity - maximum_flow(capacity, source, sink, method="dinic").flow)
+    residual.data = (residual.data > 0).astype(np.int8)
+    residual.eliminate_zeros()
+    expected = np.zeros(n + 2, bool)
+    expected[breadth_first_order(residual, source, directed=True, return_predecessors=False)] = True
+    np.testing.assert_array_equal(_source_side(capacity, source, sink), expected)
