@@ -46,6 +46,7 @@ evaluate: install
 	$(BIN)/multinmf evaluate --psb $(MULTINMF_DATA)/psb --method spectral --out experiments/results/evaluate_spectral
 	$(BIN)/multinmf evaluate --psb $(MULTINMF_DATA)/psb --method spectral --affinity gaussian --out experiments/results/evaluate_spectral_gaussian
 	$(BIN)/multinmf evaluate --psb $(MULTINMF_DATA)/psb --method nmf -k auto --out experiments/results/evaluate_nmf_auto
+	$(BIN)/multinmf evaluate --psb $(MULTINMF_DATA)/psb --method nmf --affinity gaussian --out experiments/results/evaluate_nmf_gaussian
 
 experiments: install
 	$(BIN)/python experiments/multires_agreement.py

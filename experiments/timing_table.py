@@ -1,7 +1,8 @@
 """Per-stage seconds of the full-resolution method (the paper's Table 1), hals vs anls.
 
 For synthetic starfish meshes of about 2k, 5k and 10k faces: dual graph + local distances,
-all-pairs geodesic distances, affinity, NMF with each solver on the same matrix, and labels.
+all-pairs geodesic distances, affinity, and NMF with each solver on the same matrix (the NMF stage
+includes the argmax labels and their clean-up).
 Each size is run ``--repeats`` times; the table shows medians (the machine is shared and noisy).
 
     python experiments/timing_table.py [--sizes 2000,5000,10000] [--repeats 3]
@@ -35,7 +36,6 @@ def time_once(shape) -> dict[str, float]:
         result = segment_problem(problem, shape.n_parts, solver=solver)
         row[f"{solver}_total"] = time.perf_counter() - start
         row[f"{solver}_nmf"] = result.timings["nmf"]
-        row[f"{solver}_labels"] = result.timings["labels"]
         row[f"{solver}_iter"] = result.n_iter
         row[f"{solver}_objective"] = float(result.objective[-1])
         row[f"{solver}_ri"] = compare(shape.vertices, shape.faces, result.labels, shape.labels)["ri"]
@@ -70,15 +70,15 @@ def render(rows, args) -> str:
         f"Made by `python experiments/timing_table.py --sizes {args.sizes} --repeats {args.repeats}` "
         f"on {datetime.date.today()} (2-core shared machine, default parameters, synthetic starfish, k = 6).",
         "",
-        "| faces | graph + local distances | geodesic distances | affinity | NMF hals (iter) | labels | "
+        "| faces | graph + local distances | geodesic distances | affinity | NMF + labels hals (iter) | "
         "**total hals** | NMF anls (iter) | total anls | objective hals / anls | RI error hals / anls |",
-        "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+        "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for faces, r in rows:
         prep = r["graph"] + r["distances"] + r["affinity"]
         lines.append(
             f"| {faces} | {r['graph']:.2f} | {r['distances']:.2f} | {r['affinity']:.2f} | "
-            f"{r['hals_nmf']:.2f} ({r['hals_iter']:.0f}) | {r['hals_labels']:.2f} | "
+            f"{r['hals_nmf']:.2f} ({r['hals_iter']:.0f}) | "
             f"**{prep + r['hals_total']:.2f}** | {r['anls_nmf']:.2f} ({r['anls_iter']:.0f}) | "
             f"{prep + r['anls_total']:.2f} | {r['hals_objective']:.5f} / {r['anls_objective']:.5f} | "
             f"{r['hals_ri']:.3f} / {r['anls_ri']:.3f} |"
