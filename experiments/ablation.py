@@ -65,7 +65,8 @@ def run_one(task: tuple[str, str, Path]) -> dict:
     return {"variant": variant, **row}
 
 
-def report(rows: list[dict], names: list[str], models: list[str], human: dict, snapshot, wall: float) -> str:
+def report(rows: list[dict], names: list[str], models: list[str], human: dict, snapshot, wall: float,
+           jobs: int) -> str:
     base = {r["id"]: r for r in rows if r["variant"] == "default"}
     table = []
     for name in names:
@@ -87,7 +88,7 @@ def report(rows: list[dict], names: list[str], models: list[str], human: dict, s
         f"{len(models)} models (the first of each category: {', '.join(models)}); benchmark k protocol; "
         f"seed 0; one change per row against the default pipeline (multires). Wall time of the run "
         f"{wall / 60:.1f} min. Seconds: mean `segment_many` wall time per model (all its k), BLAS "
-        "on one thread, two models at a time on the 2-core machine.",
+        f"on one thread, {jobs} model(s) at a time on the 2-core machine.",
         "",
         common.markdown_table(["variant", "change", "RI err", "CD", "GCE", "s / model",
                                "models RI better", "models RI worse"], table,
@@ -123,7 +124,7 @@ def main(argv: list[str] | None = None) -> int:
                        f"CD {common.fmt(row['cd'])} ({row['seconds']:.1f} s)")
     human = human_table(discover(psb, models), Path(os.environ.get("MULTINMF_CACHE",
                                                                    Path.home() / ".cache" / "multinmf")))
-    common.write_markdown(args.out, report(rows, names, models, human, snapshot, clock()))
+    common.write_markdown(args.out, report(rows, names, models, human, snapshot, clock(), args.jobs))
     common.log(f"wrote {args.out}")
     return 0
 
