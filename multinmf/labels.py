@@ -13,6 +13,7 @@ import heapq
 import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components
+from scipy.spatial import cKDTree
 
 from .graph import DualGraph, local_distances
 from .mesh import Mesh
@@ -30,9 +31,26 @@ def shared_edge_lengths(mesh: Mesh, graph: DualGraph) -> np.ndarray:
     return np.sqrt(np.einsum("ij,ij->i", d, d))
 
 
+#: Radius of the disc over which :func:`cut_concavity` averages the bend, as a fraction of the
+#: square root of the surface area: about two mean edge lengths of the default 3000-face proxy
+#: (0.032 sqrt(area) on the shared benchmark models), so the proxy resolves it.
+SCORE_RADIUS = 0.06
+
+
 def cut_concavity(labels: np.ndarray, mesh: Mesh, graph: DualGraph, eta: float = 0.15,
-                  angular: str = "angle") -> float:
-    """How closely the cuts between regions follow concave creases (the minima rule).
+                  angular: str = "angle", radius: float = SCORE_RADIUS) -> float:
+    """How closely the cuts between regions follow concave creases (the minima rule), measured at a
+    fixed scale so that the same shape scores alike at any face count.
+
+    The bend of a dual edge is ``ℓ w b(θ)``: edge length, ``w`` = 1 on concave edges and ``eta``
+    on convex ones, and the angular term ``b``. Around the midpoint of every cut edge, the bend of
+    the edges within ``r = radius * sqrt(area)`` is summed with the weight ``1 - (d / r)²``
+    (Epanechnikov) and divided by that kernel's integral ``π r² / 2``: a bend per unit area. The
+    score is the length-weighted mean of that density over the cut edges, divided by the density
+    of the whole surface (total bend / area). A sharp crease and a smooth valley with the same
+    turn then score alike at any face count, as long as the valley is narrower than the disc. A
+    score per cut edge would weigh a crease like 1 / (edge length) against a smooth valley, and
+    so choose differently on a proxy and on the full mesh.
 
     Parameters
     ----------
@@ -42,22 +60,33 @@ def cut_concavity(labels: np.ndarray, mesh: Mesh, graph: DualGraph, eta: float =
         Weight of convex edges relative to concave ones, as in the local distance.
     angular : {"angle", "cosine"}
         The angular term ``b(θ)``, as in the local distance.
+    radius : float
+        Kernel radius over the square root of the surface area (dimensionless).
 
     Returns
     -------
     float
-        Mean angular term ``w b(θ)`` of the dual edges that separate two labels (``w`` = 1
-        on concave edges, ``eta`` on convex ones), weighted by edge length and divided by its
-        mean over all edges: dimensionless, higher for cuts along deeper concave creases, 0
-        without cuts.
+        Dimensionless, higher for cuts along deeper concave creases, 0 without cuts.
     """
     i, j = graph.pairs.T
     cut = np.asarray(labels)[i] != np.asarray(labels)[j]
     if not cut.any():
         return 0.0
-    strength = local_distances(mesh, graph, delta=0.0, eta=eta, angular=angular)[cut]
-    length = shared_edge_lengths(mesh, graph)[cut]
-    return float(np.dot(strength, length) / length.sum()) if length.sum() > 0 else float(strength.mean())
+    length = shared_edge_lengths(mesh, graph)
+    bend = local_distances(mesh, graph, delta=0.0, eta=eta, angular=angular) * length
+    area = float(mesh.face_areas.sum())
+    r = radius * np.sqrt(area)
+    if bend.sum() <= 0 or r <= 0:
+        return 0.0
+    midpoints = 0.5 * (mesh.vertices[graph.edge_vertices[:, 0]] + mesh.vertices[graph.edge_vertices[:, 1]])
+    near = cKDTree(midpoints[cut]).sparse_distance_matrix(cKDTree(midpoints), r, output_type="ndarray")
+    weight = 1.0 - (near["v"] / r) ** 2
+    density = np.bincount(near["i"], weights=weight * bend[near["j"]], minlength=int(cut.sum()))
+    density /= 0.5 * np.pi * r * r
+    cut_length = length[cut]
+    mean_density = (np.dot(density, cut_length) / cut_length.sum() if cut_length.sum() > 0
+                    else density.mean())
+    return float(mean_density / (bend.sum() / area))
 
 
 def split_disconnected(labels: np.ndarray, graph: DualGraph) -> np.ndarray:

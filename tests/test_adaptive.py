@@ -39,6 +39,32 @@ def test_cut_concavity_ranks_valley_over_ridge_over_flat():
     assert cut_concavity(np.zeros(mesh.n_faces, dtype=np.int64), mesh, graph) == 0.0
 
 
+def two_valleys(n: int):
+    """An 8 x 2 strip with n faces per unit length, folded into two concave valleys that turn by
+    45 degrees each: a sharp crease at x = 2 and a smooth valley about 0.2 wide at x = 6."""
+    V, F = grid(8 * n, 2 * n)
+    V /= n
+    x = V[:, 0]
+    V[:, 2] = 0.5 * (np.abs(x - 2) + np.sqrt((x - 6) ** 2 + 0.1**2))
+    mesh = from_arrays(V, F)
+    return mesh, dual_graph(mesh)
+
+
+def test_cut_concavity_is_consistent_across_resolutions():
+    # Per cut edge, the crease's bend stays while the smooth valley's shrinks with the edge length;
+    # averaged over a fixed disc both keep their turn, so their ratio does not depend on n.
+    ratios = {}
+    for n in (8, 16, 32):
+        mesh, graph = two_valleys(n)
+        for radius in (0.06, 1e-9):  # 1e-9: each cut edge's own bend
+            crease, smooth = (cut_concavity(cut_at(mesh, 0, x), mesh, graph, radius=radius) for x in (2, 6))
+            ratios[n, radius] = smooth / crease
+    disc = [ratios[n, 0.06] for n in (8, 16, 32)]
+    assert max(disc) / min(disc) < 1.1
+    assert 0.5 < min(disc)
+    assert ratios[32, 1e-9] < 0.4 * ratios[8, 1e-9]
+
+
 def test_score_discounts_missing_parts():
     mesh, _ = valley_and_ridge()
     [problem] = prepare_affinities(mesh, affinity="gaussian")
