@@ -35,6 +35,8 @@ from .errors import ParameterError
 #: The flow through a node never exceeds the sum of its capacities, so keeping that sum below
 #: this bound keeps every quantity of the max-flow (edge flows, residuals) inside int32.
 _CAPACITY_BUDGET = 2**30
+#: Relative energy decrease below which a move is not an improvement (see :func:`_lowers`).
+_ENERGY_TOLERANCE = 1e-9
 
 
 def potts_energy(labels: ArrayLike, unary: ArrayLike, edges: ArrayLike, weights: ArrayLike) -> float:
@@ -72,10 +74,11 @@ def alpha_expansion(
 ) -> np.ndarray:
     """Minimise the Potts energy (see :func:`potts_energy`) by alpha-expansion.
 
-    A cycle tries an expansion move for every label in turn; cycles repeat until no label
-    improves the energy or ``max_cycles`` cycles have run. A move is accepted only when the
-    exact (float) energy strictly decreases, so the rounding of capacities to integers can cost
-    optimality but never makes the result worse than the initial labelling.
+    A cycle tries an expansion move for every label in turn; moves go on until every label has
+    been tried on the current labels without improving the energy, or ``max_cycles`` cycles have
+    run. A move is accepted only when the exact (float) energy decreases (by more than a relative
+    1e-9, float noise), so the rounding of capacities to integers can cost optimality but never
+    makes the result worse than the initial labelling.
 
     Parameters
     ----------
@@ -240,24 +243,33 @@ def _binary_cut(unary, edges, weights, labels, free) -> np.ndarray:
     proposal = _expansion_move(0, trial, unary, edges, weights, free)
     if proposal is None:
         proposal = trial
-    return proposal if _energy(proposal, unary, edges, weights) < start_energy else labels
+    return proposal if _lowers(_energy(proposal, unary, edges, weights), start_energy) else labels
 
 
 def _expand(unary, edges, weights, labels, free, max_cycles) -> np.ndarray:
-    """Expansion cycles on a validated problem (the loop of :func:`alpha_expansion`)."""
+    """Expansion moves label after label (the loop of :func:`alpha_expansion`), until every label
+    has been tried on the current labels without an improvement, or ``max_cycles`` cycles ran."""
+    n_labels = unary.shape[1]
     energy = _energy(labels, unary, edges, weights)
-    for _ in range(max_cycles):
-        improved = False
-        for alpha in range(unary.shape[1]):
-            proposal = _expansion_move(alpha, labels, unary, edges, weights, free)
-            if proposal is None:
-                continue
+    untried = n_labels  # labels not yet tried on the current labels
+    for move in range(max_cycles * n_labels):
+        proposal = _expansion_move(move % n_labels, labels, unary, edges, weights, free)
+        untried -= 1
+        if proposal is not None:
             proposal_energy = _energy(proposal, unary, edges, weights)
-            if proposal_energy < energy:
-                labels, energy, improved = proposal, proposal_energy, True
-        if not improved:
+            if _lowers(proposal_energy, energy):
+                # the label just expanded cannot improve again until another move changes the labels
+                labels, energy, untried = proposal, proposal_energy, n_labels - 1
+        if untried == 0:
             break
     return labels
+
+
+def _lowers(new: float, old: float) -> bool:
+    """Whether ``new`` is lower than ``old`` by more than float noise. Moves that only swap tied
+    nodes change the energy by about 1e-8 on a refinement band; taking them as improvements
+    made expansion run extra cycles that changed nothing."""
+    return new < old - _ENERGY_TOLERANCE * abs(old)
 
 
 def _energy(labels: np.ndarray, unary: np.ndarray, edges: np.ndarray, weights: np.ndarray) -> float:

@@ -51,6 +51,31 @@ def test_within_factor_two_of_brute_force_and_exact_for_two_labels(seed):
         assert energy == pytest.approx(optimum, abs=1e-9)
 
 
+def test_expansion_stops_once_every_label_was_tried_on_the_final_labels(monkeypatch):
+    # Everything prefers label 2: the moves for 0 (nothing to move) and 1 fail, the move for 2
+    # takes every node, and after the moves for 0 and 1 on the new labels nothing is left to try.
+    import multinmf.graphcut as graphcut
+
+    tried = []
+    move = graphcut._expansion_move
+    monkeypatch.setattr(graphcut, "_expansion_move", lambda alpha, *args: tried.append(alpha) or move(alpha, *args))
+    unary = np.tile([2.0, 1.0, 0.0], (6, 1))
+    edges = np.array([[i, i + 1] for i in range(5)])
+    labels = alpha_expansion(unary, edges, np.full(5, 0.1), np.zeros(6, dtype=np.int64))
+    assert labels.tolist() == [2] * 6
+    assert tried == [0, 1, 2, 0, 1]
+
+
+def test_moves_that_only_swap_ties_are_not_improvements():
+    # Labels 0 and 1 cost the same everywhere: swapping them changes the energy by float noise
+    # at most, so the initial labelling is kept.
+    unary = np.tile([0.1, 0.1, 5.0], (4, 1)) + np.array([[0.0, 1e-12, 0.0]])
+    labels = np.array([0, 0, 1, 1])
+    edges = np.array([[0, 1], [1, 2], [2, 3]])
+    result = alpha_expansion(unary, edges, np.full(3, 1e-13), labels)
+    assert result.tolist() == labels.tolist()
+
+
 @pytest.mark.parametrize("seed", range(10))
 def test_two_labels_exact_on_dense_strongly_coupled_graphs(seed):
     rng = np.random.default_rng(100 + seed)
