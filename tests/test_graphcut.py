@@ -67,8 +67,8 @@ def test_expansion_stops_once_every_label_was_tried_on_the_final_labels(monkeypa
 
 
 def test_moves_that_only_swap_ties_are_not_improvements():
-    # Labels 0 and 1 cost the same everywhere: swapping them changes the energy by float noise
-    # at most, so the initial labelling is kept.
+    # Labels 0 and 1 cost the same up to 1e-12: swapping them changes the energy by no more than
+    # float noise, so the initial labelling is kept.
     unary = np.tile([0.1, 0.1, 5.0], (4, 1)) + np.array([[0.0, 1e-12, 0.0]])
     labels = np.array([0, 0, 1, 1])
     edges = np.array([[0, 1], [1, 2], [2, 3]])
