@@ -7,59 +7,31 @@ The NMF never stores ``S = D^-1 A``: it keeps the symmetric ``A`` once and the d
 
 from __future__ import annotations
 
-import re
-import time
-from contextlib import contextmanager
 from dataclasses import dataclass
-from typing import Iterator
 
 import numpy as np
 
-from .errors import MemoryBudgetError, ParameterError
+from .errors import MemoryBudgetError
 from .graph import DualGraph, dual_graph, full_distance_bytes, geodesic_distances, local_distances
 from .mesh import Mesh
+from .progress import Timer, progress_bar
+from .validation import (check_choice, check_non_negative, check_positive, check_unit_interval, format_bytes,
+                         parse_bytes)
 
 #: Affinities of one kind (see :func:`affinity_inplace`).
 KERNELS = ("reciprocal", "gaussian", "local")
 #: ``"adaptive"`` prepares both Gaussian widths; the segmentation keeps the factorisation whose
-#: cuts follow the more concave creases (see :func:`multinmf.segment.best_factorization`).
+#: cuts follow the more concave creases (see :func:`multinmf.factorize.best_factorization`).
 ADAPTIVE = ("gaussian", "local")
 AFFINITIES = (*KERNELS, "adaptive")
 #: Automatic Gaussian width as a fraction of the mean finite distance.
 SIGMA_FRACTION = 0.5
 _BLOCK_ROWS_BYTES = 64 << 20
-DEFAULT_MAX_MEMORY = 4 << 30
-
-_UNITS = {"": 1, "b": 1, "k": 1 << 10, "kb": 1000, "kib": 1 << 10, "m": 1 << 20, "mb": 1000**2,
-          "mib": 1 << 20, "g": 1 << 30, "gb": 1000**3, "gib": 1 << 30, "t": 1 << 40, "tib": 1 << 40}
+#: Default memory budget (the pipeline's ``max_memory``).
+DEFAULT_MAX_MEMORY = "4GiB"
 
 
-def parse_bytes(size: int | str) -> int:
-    """Parse a memory size such as ``4GiB``, ``512MiB``, ``800KiB`` or a plain byte count."""
-    if isinstance(size, (int, np.integer)) and not isinstance(size, bool):
-        value = int(size)
-    else:
-        match = re.fullmatch(r"\s*([0-9]*\.?[0-9]+)\s*([a-zA-Z]*)\s*", str(size))
-        unit = match.group(2).lower() if match else None
-        if match is None or unit not in _UNITS:
-            raise ParameterError(f"cannot read memory size {size!r} (use e.g. 4GiB, 512MiB)")
-        value = int(float(match.group(1)) * _UNITS[unit])
-    if value <= 0:
-        raise ParameterError(f"memory size must be positive, got {size!r}")
-    return value
-
-
-def format_bytes(n: float) -> str:
-    for unit in ("B", "KiB", "MiB", "GiB"):
-        if n < 1024 or unit == "GiB":
-            return f"{n:.1f} {unit}" if unit != "B" else f"{int(n)} B"
-        n /= 1024
-    raise AssertionError  # unreachable
-
-
-
-
-def _row_blocks(m: int, n_cols: int):
+def row_blocks(m: int, n_cols: int):
     rows = max(1, _BLOCK_ROWS_BYTES // (4 * max(n_cols, 1)))
     for start in range(0, m, rows):
         yield slice(start, min(m, start + rows))
@@ -68,7 +40,7 @@ def _row_blocks(m: int, n_cols: int):
 def mean_finite_distance(G: np.ndarray) -> float:
     """Mean of the finite off-diagonal entries of ``G`` (the automatic Gaussian sigma)."""
     total, count = 0.0, 0
-    for rows in _row_blocks(len(G), G.shape[1]):
+    for rows in row_blocks(len(G), G.shape[1]):
         block = G[rows]
         finite = np.isfinite(block)
         total += float(block[finite].sum(dtype=np.float64))
@@ -80,7 +52,7 @@ def mean_finite_distance(G: np.ndarray) -> float:
 def _row_mean_finite(G: np.ndarray) -> np.ndarray:
     """Mean finite off-diagonal distance of every row, (m,) float32 (1 for a lone face)."""
     means = np.ones(len(G), dtype=np.float32)
-    for rows in _row_blocks(len(G), G.shape[1]):
+    for rows in row_blocks(len(G), G.shape[1]):
         block = G[rows]
         finite = np.isfinite(block)
         count = finite.sum(axis=1) - 1  # the zero diagonal
@@ -117,12 +89,11 @@ def affinity_inplace(G: np.ndarray, kind: str = "reciprocal", sigma: float | Non
     (m, m) float32 array
         ``G`` itself, now holding the affinity.
     """
-    if kind not in KERNELS:
-        raise ParameterError(f"affinity must be one of {KERNELS}, got {kind!r}")
+    check_choice("affinity", kind, KERNELS)
     m = len(G)
     if kind == "local":
         width = np.sqrt(SIGMA_FRACTION * _row_mean_finite(G))  # sqrt(sigma_i)
-        for rows in _row_blocks(m, m):
+        for rows in row_blocks(m, m):
             block = G[rows]
             np.square(block, out=block)
             block /= -2.0 * width[rows, None] * width[rows, None]
@@ -132,17 +103,16 @@ def affinity_inplace(G: np.ndarray, kind: str = "reciprocal", sigma: float | Non
     if kind == "gaussian":
         if sigma is None:
             sigma = SIGMA_FRACTION * mean_finite_distance(G)
-        if not np.isfinite(sigma) or sigma <= 0:
-            raise ParameterError(f"sigma must be a positive number, got {sigma}")
+        check_positive("sigma", sigma)
         scale = np.float32(-0.5 / sigma**2)
-        for rows in _row_blocks(m, m):
+        for rows in row_blocks(m, m):
             block = G[rows]
             np.square(block, out=block)
             block *= scale
             np.exp(block, out=block)
         return G
     diagonal = np.arange(m)
-    for rows in _row_blocks(m, m):
+    for rows in row_blocks(m, m):
         block = G[rows]
         local = diagonal[rows]
         block[local - rows.start, local] = np.inf
@@ -157,7 +127,7 @@ def weight_by_area(A: np.ndarray, areas: np.ndarray) -> np.ndarray:
     """``A_ij *= a_i a_j`` in place, ``a = areas / mean(areas)`` (stays symmetric)."""
     mean = areas.mean() if len(areas) else 1.0
     a = (areas / mean if mean > 0 else np.ones_like(areas)).astype(A.dtype)
-    for rows in _row_blocks(len(A), A.shape[1]):
+    for rows in row_blocks(len(A), A.shape[1]):
         A[rows] *= a[rows, None]
         A[rows] *= a[None, :]
     return A
@@ -166,20 +136,9 @@ def weight_by_area(A: np.ndarray, areas: np.ndarray) -> np.ndarray:
 def degrees(A: np.ndarray) -> np.ndarray:
     """Row sums ``d = A 1`` as float64, (m,); strictly positive for the affinities above."""
     d = np.empty(len(A), dtype=np.float64)
-    for rows in _row_blocks(len(A), A.shape[1]):
+    for rows in row_blocks(len(A), A.shape[1]):
         d[rows] = A[rows].sum(axis=1, dtype=np.float64)
     return d
-
-
-class Timer:
-    def __init__(self) -> None:
-        self.seconds: dict[str, float] = {}
-
-    @contextmanager
-    def stage(self, name: str) -> Iterator[None]:
-        start = time.perf_counter()
-        yield
-        self.seconds[name] = self.seconds.get(name, 0.0) + time.perf_counter() - start
 
 
 @dataclass(eq=False)
@@ -247,8 +206,7 @@ def prepare_affinity(
     MemoryBudgetError
         The dense (m, m) matrix would not fit in ``max_memory``.
     """
-    if affinity not in KERNELS:
-        raise ParameterError(f"affinity must be one of {KERNELS}, got {affinity!r}")
+    check_choice("affinity", affinity, KERNELS)
     [problem] = prepare_affinities(mesh, affinity=affinity, delta=delta, eta=eta, angular=angular,
                                    sigma=sigma, area_weighted=area_weighted, max_memory=max_memory,
                                    progress=progress)
@@ -273,17 +231,16 @@ def prepare_affinities(
     parameters are those of :func:`prepare_affinity`; the memory budget counts one dense (m, m)
     matrix per kind.
     """
-    _check_unit_interval("delta", delta)
-    _check_non_negative("eta", eta)
-    if affinity not in AFFINITIES:
-        raise ParameterError(f"affinity must be one of {AFFINITIES}, got {affinity!r}")
+    check_unit_interval("delta", delta)
+    check_non_negative("eta", eta)
+    check_choice("affinity", affinity, AFFINITIES)
     kinds = ADAPTIVE if affinity == "adaptive" else (affinity,)
     check_memory(mesh.n_faces, max_memory, copies=len(kinds))
     timer = Timer()
     with timer.stage("graph"):
         graph = dual_graph(mesh)
         weights = local_distances(mesh, graph, delta=delta, eta=eta, angular=angular)
-    with timer.stage("distances"), _progress_bar(mesh.n_faces, "distances", progress) as bar:
+    with timer.stage("distances"), progress_bar(mesh.n_faces, "distances", progress) as bar:
         G = geodesic_distances(graph, weights, progress=bar.update)
     problems = []
     for n, kind in enumerate(kinds, 1):
@@ -296,27 +253,3 @@ def prepare_affinities(
     for problem in problems:
         problem.timings = dict(timer.seconds)
     return problems
-
-
-@contextmanager
-def _progress_bar(total: int, desc: str, enabled: bool):
-    from tqdm.auto import tqdm
-
-    bar = tqdm(total=total, desc=desc, unit="rows", disable=not enabled, leave=False)
-    try:
-        yield bar
-    finally:
-        bar.close()
-
-
-def _check_non_negative(name: str, value: float) -> None:
-    if not (isinstance(value, (int, float, np.floating)) and np.isfinite(value) and value >= 0):
-        raise ParameterError(f"{name} must be a non-negative number, got {value!r}")
-
-
-def _check_unit_interval(name: str, value: float) -> None:
-    _check_non_negative(name, value)
-    if value > 1:
-        raise ParameterError(f"{name} must lie in [0, 1], got {value}")
-
-

@@ -1,14 +1,15 @@
-"""``multinmf batch``: segment a collection of meshes on a Dask cluster.
+"""Batch segmentation: many meshes, one Dask task each, resumable.
 
 Every mesh is one Dask task (:func:`segment_task`): it loads the mesh, segments it with
-:func:`multinmf.segment.segment_many` and writes ``OUT/<path relative to the input root>/<stem>``
-``.ply``, ``.seg`` and ``.json`` atomically, returning a small status dict. Failures become a
-``failed`` status with the error message, so one bad mesh never stops the others.
+:func:`multinmf.api.segment_many` and writes ``OUT/<path relative to the input root>/<stem>``
+``.ply``, ``.seg`` and ``.json`` atomically (``<stem>_k4.*`` … with several k), returning a small
+status dict. Failures become a ``failed`` status with the error message, so one bad mesh never
+stops the others.
 
-Without ``--scheduler`` an embedded :class:`distributed.LocalCluster` runs the tasks: one process
-per worker, one thread per worker, every socket on 127.0.0.1. With ``--scheduler ADDRESS`` the tasks
-go to an existing cluster (optionally over TLS); its workers must have multinmf installed and see
-the inputs and ``--out`` at the same paths (a shared file system).
+Without a scheduler an embedded :class:`distributed.LocalCluster` runs the tasks
+(:func:`multinmf.cluster.start_local_cluster`). With a scheduler address the tasks go to an
+existing cluster (optionally over TLS); its workers must have multinmf installed and see the
+inputs and the output directory at the same paths (a shared file system).
 
 A rerun skips meshes whose outputs are complete: the per-mesh JSON is written last and records the
 parameters, k, the multinmf version, the input's size and modification time, the face count and
@@ -19,7 +20,6 @@ triangle count. Anything else (failed, partial, changed input, other parameters)
 
 from __future__ import annotations
 
-import argparse
 import datetime as _dt
 import glob
 import json
@@ -32,93 +32,14 @@ from pathlib import Path, PurePosixPath
 from typing import Any, Callable, Sequence
 
 from . import __version__
+from .cluster import connect_scheduler, dashboard_message, start_local_cluster
 from .errors import MultinmfError, ParameterError
+from .formats import MESH_EXTENSIONS
+from .formats.ply import ply_face_count
+from .outputs import OutputSet
 
 EXIT_OK, EXIT_FAILED = 0, 1
 MANIFEST = "manifest.json"
-OUTPUT_KINDS = ("ply", "seg", "json")
-
-
-def _mesh_extensions() -> tuple[str, ...]:
-    from .mesh import MESH_EXTENSIONS  # lazily: building the CLI parser must stay cheap
-
-    return MESH_EXTENSIONS
-
-
-# ----------------------------------------------------------------------------- argument parsing
-
-
-def _positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
-    return value
-
-
-def _non_negative(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not value >= 0 or value == float("inf"):
-        raise argparse.ArgumentTypeError(f"expected a non-negative finite number, got {text!r}")
-    return value
-
-
-def add_batch_parser(subparsers: Any) -> argparse.ArgumentParser:
-    """Add the ``batch`` subcommand to ``subparsers`` (from ``ArgumentParser.add_subparsers``)."""
-    batch = subparsers.add_parser(
-        "batch", help="segment every mesh of directories, files or globs (on Dask)",
-        description="Segment many meshes, one Dask task per mesh. Outputs go to "
-                    "OUT/<path relative to the input root>/<stem>.{ply,seg,json} plus OUT/manifest.json; "
-                    "a rerun skips meshes whose outputs are complete.")
-    batch.add_argument("inputs", nargs="+", metavar="INPUT",
-                       help="mesh files, directories (searched recursively for off/ply/obj/stl/glb/gltf) or globs")
-    batch.add_argument("--out", type=Path, required=True, metavar="DIR", help="output directory (created if missing)")
-    batch.add_argument("-k", "--n-segments", dest="k", type=_positive_int, required=True,
-                       help="number of segments")
-    batch.add_argument("--workers", type=_positive_int, metavar="N",
-                       help="worker processes of the local cluster (default: the CPU count)")
-    add_scheduler_arguments(batch, "use an existing Dask scheduler, e.g. tcp://host:8786 or tls://host:8786")
-    batch.add_argument("--method", default="nmf", choices=["nmf", "spectral"],
-                       help="sparse NMF, or the spectral-clustering baseline")
-    batch.add_argument("--resolution", default="multires", choices=["multires", "full"],
-                       help="decimated proxy + refinement (default), or the dense method on every face")
-    batch.add_argument("--solver", default="hals", choices=["hals", "anls"])
-    batch.add_argument("--proxy-faces", type=_positive_int, default=3000, metavar="N",
-                       help="faces of the decimated proxy (multires, default 3000)")
-    batch.add_argument("--no-refine", dest="refine", action="store_false",
-                       help="multires: keep the projected labels (no graph cut)")
-    batch.add_argument("--smoothing", type=_non_negative, default=1.0, metavar="λ",
-                       help="graph-cut boundary smoothness λ (default 1.0)")
-    batch.add_argument("--seed", type=int, default=0, metavar="N", help="random seed (default 0)")
-    batch.add_argument("--max-memory", default="4GiB", metavar="SIZE", help="memory budget per mesh (default 4GiB)")
-    batch.add_argument("--quiet", action="store_true",
-                       help="no progress or messages on stderr (failed meshes are still reported)")
-    return batch
-
-
-def add_scheduler_arguments(parser: argparse.ArgumentParser, help_text: str) -> None:
-    """``--scheduler`` and its TLS options (shared by ``batch`` and ``segment``)."""
-    parser.add_argument("--scheduler", metavar="ADDRESS", help=help_text)
-    parser.add_argument("--tls-ca-file", type=Path, metavar="FILE", help="CA certificate (PEM) for --scheduler")
-    parser.add_argument("--tls-cert", type=Path, metavar="FILE", help="client certificate (PEM)")
-    parser.add_argument("--tls-key", type=Path, metavar="FILE",
-                        help="client private key (PEM; not needed if --tls-cert holds it)")
-
-
-def segment_params(args: argparse.Namespace) -> dict[str, Any]:
-    """The :func:`segment_many` keywords of a parsed ``batch`` command line, validated."""
-    from .segment import Params
-
-    params = dict(method=args.method, resolution=args.resolution, solver=args.solver,
-                  proxy_faces=args.proxy_faces, refine=args.refine, smoothing=args.smoothing,
-                  seed=args.seed, max_memory=args.max_memory)
-    Params(**params)  # raises ParameterError with a one-line message
-    return params
 
 
 # ----------------------------------------------------------------------------- inputs -> outputs
@@ -132,13 +53,15 @@ class Item:
     shown: str              # the path as the user would recognise it (for messages, manifest)
     relative: PurePosixPath  # output path without extension, relative to --out
 
-    def outputs(self, out: Path) -> dict[str, Path]:
+    def outputs(self, out: Path, ks: Sequence[int | str]) -> list[OutputSet]:
+        """One output set per k: ``<stem>.ply|seg|json``, or ``<stem>_k4.*`` … for several k."""
         base = out.joinpath(*self.relative.parts)
-        return {kind: base.with_name(f"{base.name}.{kind}") for kind in OUTPUT_KINDS}
+        single = OutputSet(*(base.with_name(f"{base.name}.{kind}") for kind in ("ply", "seg", "json")))
+        return [single] if len(ks) == 1 else [single.for_k(k) for k in ks]
 
 
 def _is_mesh_name(name: str) -> bool:
-    return not name.startswith(".") and os.path.splitext(name)[1].lower() in _mesh_extensions()
+    return not name.startswith(".") and os.path.splitext(name)[1].lower() in MESH_EXTENSIONS
 
 
 def _abs(path: str | os.PathLike) -> Path:
@@ -233,7 +156,7 @@ def collect_inputs(inputs: Sequence[str | os.PathLike], out: Path | None = None)
             raise ParameterError(f"{text}: no such file or directory")
     if not sources:
         raise ParameterError("no mesh files found in the inputs "
-                             f"(looked for {', '.join(_mesh_extensions())})")
+                             f"(looked for {', '.join(MESH_EXTENSIONS)})")
     root = Path(os.path.commonpath([str(r) for r in roots]))
     items, taken = [], {MANIFEST.rsplit(".", 1)[0].casefold()}  # OUT/manifest.json is reserved
     wanted = []
@@ -256,12 +179,12 @@ def collect_inputs(inputs: Sequence[str | os.PathLike], out: Path | None = None)
     return items
 
 
-def check_outputs(items: Sequence[Item], out: Path) -> None:
+def check_outputs(items: Sequence[Item], out: Path, ks: Sequence[int | str]) -> None:
     """Refuse outputs that would leave ``out`` (through symlinks) or overwrite an input."""
     real_out = out.resolve()
     inputs = {item.source.resolve() for item in items}
     for item in items:
-        for path in item.outputs(out).values():
+        for path in (path for outputs in item.outputs(out, ks) for path in outputs.files()):
             real = path.resolve()
             if not real.is_relative_to(real_out):
                 raise ParameterError(f"{path}: output would be written outside {out} (symlink?)")
@@ -288,60 +211,53 @@ def _error_message(source: str, err: BaseException) -> str:
     return f"{source}: {type(err).__name__}: {text}"
 
 
-def segment_task(source: str, outputs: dict[str, str], k: int, params: dict[str, Any]) -> dict[str, Any]:
+def segment_task(source: str, outputs: list[OutputSet], ks: list[int | str], params: dict[str, Any]) -> dict[str, Any]:
     """Segment one mesh and write its outputs; the unit of work of a batch (runs on a worker).
 
-    Loads ``source``, runs ``segment_many(mesh, None, [k], **params)`` with BLAS capped to one
-    thread, and writes ``outputs["ply"]``, ``outputs["seg"]`` and, last, ``outputs["json"]``
-    (each atomically; an old JSON is removed first, so a crash never leaves a JSON beside
-    outputs it does not describe). Never raises for a bad mesh.
+    Loads ``source``, runs ``segment_many(mesh, None, ks, **params)`` with BLAS capped to one
+    thread, and writes each k's ``ply``, ``seg`` and, last, ``json`` (each atomically; old JSONs
+    are removed first, so a crash never leaves a JSON beside outputs it does not describe).
+    Never raises for a bad mesh.
 
     Returns
     -------
     dict
         ``status`` ("done" or "failed"), ``error`` (message or None), ``seconds`` (wall),
-        ``cpu_seconds`` (of the worker process), ``n_regions``, ``n_faces``, ``worker`` (host:pid).
+        ``cpu_seconds`` (of the worker process), ``n_regions`` (of the first k), ``n_faces``,
+        ``worker`` (host:pid).
     """
     import socket
 
     from threadpoolctl import threadpool_limits
 
-    from . import io
-    from .mesh import load_mesh
-    from .segment import segment_many
+    from .api import segment_many
+    from .formats import load_mesh
+    from .outputs import write_outputs
 
     start, start_cpu = time.perf_counter(), time.process_time()
     status: dict[str, Any] = {"status": "failed", "error": None, "seconds": None, "cpu_seconds": None,
                               "n_regions": None, "n_faces": None,
                               "worker": f"{socket.gethostname()}:{os.getpid()}"}
-    paths = {kind: Path(p) for kind, p in outputs.items()}
     try:
-        paths["json"].unlink(missing_ok=True)
+        for output in outputs:
+            Path(output.json).unlink(missing_ok=True)
         stamp = _input_stamp(source)
         with threadpool_limits(limits=1):
             mesh = load_mesh(source)
             load_seconds = time.perf_counter() - start
-            result = segment_many(mesh, None, [k], **params, progress=False)[0]
-            write_start = time.perf_counter()
-            for path in paths.values():
-                path.parent.mkdir(parents=True, exist_ok=True)
-            io.write_labelled_ply(paths["ply"], mesh, result.labels)
-            io.write_seg(paths["seg"], result.labels)
-            seconds = time.perf_counter() - start
-            summary = result.summary()
-            summary["input"] = source
-            summary["outputs"] = {kind: str(path) for kind, path in paths.items()}
-            summary["timings"] = {"load": round(load_seconds, 4), **summary["timings"],
-                                  "write": round(time.perf_counter() - write_start, 4)}
-            summary["batch"] = {"version": __version__, "k": k, "params": _json_roundtrip(params),
-                                "n_faces": int(mesh.n_source_faces), "n_triangles": int(mesh.n_faces),
-                                "input": stamp, "seconds": round(seconds, 4)}
-            io.write_json(paths["json"], summary)
-        status.update(status="done", n_regions=int(result.n_regions), n_faces=int(mesh.n_source_faces))
+            results = segment_many(mesh, None, ks, **params, progress=False)
+            for output in outputs:
+                Path(output.ply).parent.mkdir(parents=True, exist_ok=True)
+            for k, result, output in zip(ks, results, outputs):
+                record = {"version": __version__, "k": k, "params": _json_roundtrip(params),
+                          "n_faces": int(mesh.n_source_faces), "n_triangles": int(mesh.n_faces),
+                          "input": stamp, "seconds": round(time.perf_counter() - start, 4)}
+                write_outputs(output, mesh, result, {"input": source, "batch": record}, load_seconds)
+        status.update(status="done", n_regions=int(results[0].n_regions), n_faces=int(mesh.n_source_faces))
     except Exception as err:  # one bad mesh must never stop the batch
-        for kind in ("json", "seg", "ply"):
+        for path in (path for output in outputs for path in output.files()):
             try:
-                paths[kind].unlink(missing_ok=True)
+                path.unlink(missing_ok=True)
             except OSError:
                 pass
         status["error"] = _error_message(source, err)
@@ -362,19 +278,7 @@ def _count_lines(path: Path) -> int:
     return count + (last != b"\n")
 
 
-def _ply_face_count(path: Path) -> int | None:
-    with open(path, "rb") as handle:
-        header = handle.read(4096)
-    if not header.startswith(b"ply\n") or b"end_header\n" not in header:
-        return None
-    for line in header.split(b"end_header\n", 1)[0].splitlines():
-        words = line.split()
-        if len(words) == 3 and words[:2] == [b"element", b"face"]:
-            return int(words[2])
-    return None
-
-
-def completed_record(source: Path, outputs: dict[str, Path], k: int, params: dict[str, Any]) -> dict | None:
+def completed_record(source: Path, outputs: OutputSet, k: int | str, params: dict[str, Any]) -> dict | None:
     """The JSON summary of a finished, valid earlier run of this mesh, or None to redo it.
 
     Valid means: the JSON parses and records this multinmf version, ``k`` and ``params``, and
@@ -382,136 +286,51 @@ def completed_record(source: Path, outputs: dict[str, Path], k: int, params: dic
     PLY header the recorded triangle count. The mesh itself is not read.
     """
     try:
-        summary = json.loads(outputs["json"].read_text())
+        summary = json.loads(Path(outputs.json).read_text())
         record = summary["batch"]
         if (record["version"] != __version__ or record["k"] != k
                 or record["params"] != _json_roundtrip(params)
                 or record["input"] != _input_stamp(source)):
             return None
-        if _count_lines(outputs["seg"]) != record["n_faces"]:
+        if _count_lines(outputs.seg) != record["n_faces"]:
             return None
-        if _ply_face_count(outputs["ply"]) != record["n_triangles"]:
+        if ply_face_count(outputs.ply) != record["n_triangles"]:
             return None
         return summary
     except (OSError, ValueError, KeyError, TypeError):
         return None
 
 
-# ----------------------------------------------------------------------------- clusters
+# ----------------------------------------------------------------------------- the run
 
 
-def start_local_cluster(n_workers: int):
-    """The embedded default: ``n_workers`` processes, one thread each, listening on 127.0.0.1."""
-    from distributed import LocalCluster
-
-    return LocalCluster(n_workers=n_workers, threads_per_worker=1, processes=True, host="127.0.0.1",
-                        dashboard_address="127.0.0.1:0")
-
-
-def dashboard_message(cluster) -> str:
-    """Where the dashboard of a local cluster is, or why there is none (bokeh missing)."""
-    try:
-        import distributed.dashboard.core  # noqa: F401  (imports bokeh, checks its version)
-    except ImportError as err:
-        return f"dashboard: not available ({err}; install bokeh to get it)"
-    return f"dashboard: {cluster.dashboard_link}"
-
-
-def cluster_security(args: argparse.Namespace):
-    """Dask ``Security`` from the TLS options of a parsed command line, or None without them."""
-    tls = {"--tls-ca-file": args.tls_ca_file, "--tls-cert": args.tls_cert, "--tls-key": args.tls_key}
-    given = {name: path for name, path in tls.items() if path is not None}
-    if not given:
-        return None
-    if args.scheduler is None:
-        raise ParameterError(f"{', '.join(given)}: TLS options need --scheduler (the local cluster is loopback only)")
-    if not args.scheduler.startswith("tls://"):
-        raise ParameterError(f"{args.scheduler}: TLS options need a tls:// scheduler address")
-    for name in ("--tls-ca-file", "--tls-cert"):
-        if tls[name] is None:
-            raise ParameterError(f"{name} is required with TLS (CA, client certificate, optional key)")
-    for name, path in given.items():
-        if not path.is_file():
-            raise ParameterError(f"{path}: {name} file not found")
-    from distributed.security import Security
-
-    return Security(tls_ca_file=str(args.tls_ca_file), tls_client_cert=str(args.tls_cert),
-                    tls_client_key=None if args.tls_key is None else str(args.tls_key),
-                    require_encryption=True)
-
-
-def _connect(args: argparse.Namespace, security, n_tasks: int, log: Callable[[str], None]):
+def _connect(scheduler: str | None, security, workers: int | None, n_tasks: int, log: Callable[[str], None]):
     """(client, cluster or None, description dict) for the chosen engine."""
     from distributed import Client
 
-    if args.scheduler is None:
-        n_workers = min(args.workers or os.cpu_count() or 1, n_tasks)
+    if scheduler is None:
+        n_workers = min(workers or os.cpu_count() or 1, n_tasks)
         cluster = start_local_cluster(n_workers)
         client = Client(cluster)
         log(f"local Dask cluster: {n_workers} worker(s) x 1 thread, scheduler {cluster.scheduler_address}")
         log(dashboard_message(cluster))
         return client, cluster, {"scheduler": cluster.scheduler_address, "local": True,
                                  "workers": n_workers, "dashboard": cluster.dashboard_link}
-    client = connect_scheduler(args.scheduler, security, log)
-    return client, None, {"scheduler": args.scheduler, "local": False, "workers": len(client.nthreads())}
-
-
-def connect_scheduler(address: str, security, log: Callable[[str], None]):
-    """A ``distributed.Client`` of the scheduler at ``address``; one-line error if unreachable."""
-    try:
-        from distributed import Client
-    except ImportError:
-        raise MultinmfError("--scheduler needs Dask: pip install 'dask[distributed]'") from None
-    try:
-        client = Client(address, security=security) if security else Client(address)
-    except (OSError, TimeoutError, ValueError) as err:
-        raise MultinmfError(f"{address}: cannot connect to the Dask scheduler ({err})") from None
-    workers = client.nthreads()  # worker address -> threads
-    log(f"Dask scheduler {address}: {len(workers)} worker(s), {sum(workers.values())} thread(s)"
-        + ("" if workers else "; waiting for workers"))
-    return client
-
-
-class ClusterMap:
-    """``map(function, problems)`` on a Dask cluster, for the refinement's patch problems.
-
-    The problems are sent in about ``chunks_per_thread`` chunks per worker thread (one patch is
-    often a few milliseconds of work, less than a task's overhead) and the results come back in
-    order, so the labels are those of the built-in ``map``.
-    """
-
-    def __init__(self, client, chunks_per_thread: int = 4) -> None:
-        self.client, self.chunks_per_thread = client, chunks_per_thread
-
-    def __call__(self, function: Callable, problems) -> Any:
-        problems = list(problems)
-        if not problems:
-            return
-        threads = max(1, sum(self.client.nthreads().values()))
-        n_chunks = min(len(problems), self.chunks_per_thread * threads)
-        bounds = [len(problems) * i // n_chunks for i in range(n_chunks + 1)]
-        futures = [self.client.submit(_solve_chunk, function, problems[a:b], pure=False)
-                   for a, b in zip(bounds[:-1], bounds[1:])]
-        for future in futures:
-            yield from future.result()
-
-
-def _solve_chunk(function: Callable, problems: list) -> list:
-    from threadpoolctl import threadpool_limits
-
-    with threadpool_limits(limits=1):  # one thread per worker, as for batch tasks
-        return [function(problem) for problem in problems]
-
-
-# ----------------------------------------------------------------------------- the command
+    client = connect_scheduler(scheduler, security, log)
+    return client, None, {"scheduler": scheduler, "local": False, "workers": len(client.nthreads())}
 
 
 def _now() -> str:
     return _dt.datetime.now().astimezone().isoformat(timespec="seconds")
 
 
-def _entry(item: Item, out: Path, status: str, **fields: Any) -> dict[str, Any]:
-    outputs = {kind: str(PurePosixPath(*path.relative_to(out).parts)) for kind, path in item.outputs(out).items()}
+def _entry(item: Item, out: Path, ks: Sequence[int | str], status: str, **fields: Any) -> dict[str, Any]:
+    def relative(outputs: OutputSet) -> dict[str, str]:
+        return {kind: str(PurePosixPath(*Path(path).relative_to(out).parts))
+                for kind, path in (("ply", outputs.ply), ("seg", outputs.seg), ("json", outputs.json))}
+
+    sets = item.outputs(out, ks)
+    outputs = relative(sets[0]) if len(ks) == 1 else {f"k{k}": relative(o) for k, o in zip(ks, sets)}
     entry = {"input": item.shown, "outputs": outputs, "status": status, "error": None, "seconds": None,
              "cpu_seconds": None, "n_regions": None, "n_faces": None, "reused": False, "worker": None}
     entry.update(fields)
@@ -520,19 +339,46 @@ def _entry(item: Item, out: Path, status: str, **fields: Any) -> dict[str, Any]:
 
 def _write_manifest(out: Path, header: dict[str, Any], entries: list[dict[str, Any]],
                     timings: dict[str, float]) -> None:
-    from . import io
+    from .outputs import write_json
 
     counts = {"total": len(entries)}
     for name in ("done", "failed", "pending"):
         counts[name] = sum(e["status"] == name for e in entries)
     counts["reused"] = sum(bool(e["reused"]) for e in entries)
-    io.write_json(out / MANIFEST, {**header, "updated": _now(), "counts": counts,
-                                   "timings": {k: round(v, 3) for k, v in timings.items()},
-                                   "meshes": entries})
+    write_json(out / MANIFEST, {**header, "updated": _now(), "counts": counts,
+                                "timings": {k: round(v, 3) for k, v in timings.items()},
+                                "meshes": entries})
 
 
-def run_batch(args: argparse.Namespace) -> int:
-    """Run ``multinmf batch``: 0 when every mesh is done, 1 when any failed.
+def _completed(item: Item, out: Path, ks: Sequence[int | str], params: dict[str, Any]) -> dict | None:
+    """The first k's record when every k of ``item`` is complete, else None."""
+    records = [completed_record(item.source, outputs, k, params) for k, outputs in zip(ks, item.outputs(out, ks))]
+    return records[0] if all(r is not None for r in records) else None
+
+
+def run_batch(inputs: Sequence[str], out: Path, ks: Sequence[int | str], params: dict[str, Any], *,
+              workers: int | None = None, scheduler: str | None = None, security=None,
+              quiet: bool = False) -> int:
+    """Segment every mesh of ``inputs`` into ``out``: 0 when every mesh is done, 1 when any failed.
+
+    Parameters
+    ----------
+    inputs : sequence of str
+        Mesh files, directories (searched recursively) and globs (see :func:`collect_inputs`).
+    out : Path
+        Output directory (created if missing).
+    ks : sequence of int or "auto"
+        The values of k; several give one output set per k.
+    params : dict
+        Pipeline parameters (:class:`multinmf.params.Params` fields except ``progress``).
+    workers : int, optional
+        Processes of the local cluster (default: the CPU count).
+    scheduler : str, optional
+        Address of an existing Dask scheduler instead of the local cluster.
+    security : distributed.security.Security, optional
+        TLS settings for ``scheduler``.
+    quiet : bool
+        No progress or messages on stderr.
 
     Raises
     ------
@@ -540,41 +386,39 @@ def run_batch(args: argparse.Namespace) -> int:
         Bad inputs or options (the CLI prints one line and exits 2).
     """
     started = time.perf_counter()
-    quiet = getattr(args, "quiet", False)
     log = (lambda msg: None) if quiet else (lambda msg: print(msg, file=sys.stderr, flush=True))
-    if args.scheduler is not None and args.workers is not None:
+    if scheduler is not None and workers is not None:
         raise ParameterError("--workers sizes the local cluster; with --scheduler the cluster has its own workers")
-    security = cluster_security(args)
-    params = segment_params(args)
     try:
         import distributed  # noqa: F401
     except ImportError:
         raise MultinmfError("multinmf batch needs Dask: pip install 'dask[distributed]'") from None
-    out: Path = args.out
     if out.exists() and not out.is_dir():
         raise ParameterError(f"{out}: --out exists and is not a directory")
-    items = collect_inputs(args.inputs, out)
+    items = collect_inputs(inputs, out)
     try:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as err:
         raise ParameterError(f"{out}: cannot create the output directory ({err.strerror or err})") from None
     out = _abs(out)
-    check_outputs(items, out)
+    check_outputs(items, out, ks)
 
-    header = {"multinmf": __version__, "command": "batch", "k": args.k, "params": params,
+    k_record = ks[0] if len(ks) == 1 else list(ks)
+    header = {"multinmf": __version__, "command": "batch", "k": k_record, "params": params,
               "out": str(out), "started": _now(), "cluster": None}
     entries: list[dict[str, Any]] = []
     todo: list[int] = []
     for index, item in enumerate(items):
-        record = completed_record(item.source, item.outputs(out), args.k, params)
+        record = _completed(item, out, ks, params)
         if record is None:
-            entries.append(_entry(item, out, "pending"))
+            entries.append(_entry(item, out, ks, "pending"))
             todo.append(index)
         else:
-            entries.append(_entry(item, out, "done", reused=True, seconds=record["batch"]["seconds"],
+            entries.append(_entry(item, out, ks, "done", reused=True, seconds=record["batch"]["seconds"],
                                   n_regions=record["n_regions"], n_faces=record["batch"]["n_faces"]))
     timings = {"scan": time.perf_counter() - started}
-    log(f"{len(items)} mesh(es): {len(items) - len(todo)} already done, {len(todo)} to segment (k={args.k})")
+    shown_k = ",".join(map(str, ks))
+    log(f"{len(items)} mesh(es): {len(items) - len(todo)} already done, {len(todo)} to segment (k={shown_k})")
     if not todo:
         timings["total"] = time.perf_counter() - started
         _write_manifest(out, header, entries, timings)
@@ -584,14 +428,14 @@ def run_batch(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
     cluster_start = time.perf_counter()
-    client, cluster, header["cluster"] = _connect(args, security, len(todo), log)
+    client, cluster, header["cluster"] = _connect(scheduler, security, workers, len(todo), log)
     timings["cluster_start"] = time.perf_counter() - cluster_start
     bar = tqdm(total=len(items), initial=len(items) - len(todo), desc="meshes", unit="mesh",
                file=sys.stderr, disable=quiet, dynamic_ncols=True)
     run_start = time.perf_counter()
     try:
         _write_manifest(out, header, entries, timings)
-        _run_tasks(client, items, todo, entries, out, args.k, params, bar,
+        _run_tasks(client, items, todo, entries, out, ks, params, bar,
                    lambda: _write_manifest(out, header, entries, timings))
     finally:
         bar.close()
@@ -609,8 +453,8 @@ def run_batch(args: argparse.Namespace) -> int:
     return EXIT_FAILED if failed else EXIT_OK
 
 
-def _run_tasks(client, items: list[Item], todo: list[int], entries: list[dict], out: Path, k: int,
-               params: dict[str, Any], bar, save: Callable[[], None]) -> None:
+def _run_tasks(client, items: list[Item], todo: list[int], entries: list[dict], out: Path,
+               ks: Sequence[int | str], params: dict[str, Any], bar, save: Callable[[], None]) -> None:
     """Submit one task per mesh (largest files first) and record each status as it arrives."""
     from distributed import as_completed
 
@@ -623,9 +467,8 @@ def _run_tasks(client, items: list[Item], todo: list[int], entries: list[dict], 
     futures = {}
     for index in sorted(todo, key=lambda i: -size(i)):
         item = items[index]
-        outputs = {kind: str(path) for kind, path in item.outputs(out).items()}
-        future = client.submit(segment_task, str(item.source), outputs, k, params, pure=False,
-                               priority=len(todo) - len(futures))
+        future = client.submit(segment_task, str(item.source), item.outputs(out, ks), list(ks), params,
+                               pure=False, priority=len(todo) - len(futures))
         futures[future] = index
     last_save = time.monotonic()
     for future, result in as_completed(futures, with_results=True, raise_errors=False):
@@ -636,7 +479,7 @@ def _run_tasks(client, items: list[Item], todo: list[int], entries: list[dict], 
             result = {"status": "failed", "error": f"{item.shown}: task failed on the cluster ({reason})"}
         fields = {key: result.get(key) for key in ("error", "seconds", "cpu_seconds", "n_regions", "n_faces",
                                                    "worker")}
-        entries[index] = _entry(item, out, result["status"], **fields)
+        entries[index] = _entry(item, out, ks, result["status"], **fields)
         if result["status"] != "done":
             bar.write(f"failed: {result['error']}", file=sys.stderr)
         bar.update(1)

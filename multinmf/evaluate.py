@@ -10,12 +10,9 @@ human segmentation against the other humans of the same model (leave-one-out).
 
 from __future__ import annotations
 
-import argparse
 import csv
 import hashlib
 import json
-import os
-import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -24,8 +21,10 @@ from typing import Any, Callable, Sequence
 import numpy as np
 
 from .errors import MultinmfError, ParameterError
-from .io import atomic_open, read_seg
-from .mesh import Mesh, load_mesh
+from .fileio import atomic_open
+from .formats import load_mesh
+from .formats.seg import read_seg
+from .mesh import Mesh
 from .metrics import compare
 
 #: Metrics reported, in table order (benchmark names).
@@ -138,7 +137,7 @@ def evaluate_model(model: Model, run: SegmentFn) -> dict[str, Any]:
 
 def segmenter(k_mode: str, **params: Any) -> SegmentFn:
     """The ``run`` function of :func:`evaluate_model` for the pipeline with ``params``."""
-    from .segment import segment, segment_many
+    from .api import segment, segment_many
 
     def run(mesh: Mesh, ks: list[int]) -> dict[int, np.ndarray]:
         if k_mode == "auto":
@@ -217,44 +216,3 @@ def write_per_model(path: Path, rows: list[dict[str, Any]]) -> None:
             cells = [row.get(c) for c in columns]
             handle.write("\t".join("" if c is None else (f"{c:.6f}" if isinstance(c, float) else str(c))
                                    for c in cells) + "\n")
-
-
-def add_evaluate_parser(commands: argparse._SubParsersAction) -> None:
-    ev = commands.add_parser("evaluate", help="score a method on the Princeton benchmark")
-    ev.add_argument("--psb", type=Path, required=True, help="benchmark folder (models.tsv, off/, seg/)")
-    ev.add_argument("--models", help="comma-separated model ids (default all)")
-    ev.add_argument("--method", default="nmf", choices=["nmf", "spectral"])
-    ev.add_argument("--resolution", default="multires", choices=["multires", "full"])
-    ev.add_argument("--affinity", default="adaptive", choices=["adaptive", "gaussian", "local", "reciprocal"])
-    ev.add_argument("--angular", default="angle", choices=["angle", "cosine"],
-                    help="angular distance term: dihedral angle (default) or the paper's 1 - cos")
-    ev.add_argument("-k", default="protocol", choices=["protocol", "auto"],
-                    help="protocol: one run per human segment count (default); auto: the method picks k")
-    ev.add_argument("--seed", type=int, default=0)
-    ev.add_argument("--out", type=Path, default=Path("out/evaluate"), help="results folder")
-    ev.add_argument("--quiet", action="store_true")
-
-
-def run_evaluate(args: argparse.Namespace) -> int:
-    from tqdm.auto import tqdm
-
-    models = discover(args.psb, None if args.models is None else args.models.split(","))
-    args.out.mkdir(parents=True, exist_ok=True)
-    run = segmenter(args.k, method=args.method, resolution=args.resolution, affinity=args.affinity,
-                    angular=args.angular, seed=args.seed)
-    rows = []
-    for model in tqdm(models, desc="models", unit="model", disable=args.quiet, file=sys.stderr):
-        try:
-            rows.append(evaluate_model(model, run))
-        except (MultinmfError, ValueError) as err:
-            rows.append({"id": model.id, "category": model.category, "error": str(err).replace("\t", " ")})
-    cache = Path(os.environ.get("MULTINMF_CACHE", Path.home() / ".cache" / "multinmf"))
-    human = human_table(models, cache)
-    title = (f"{args.method}, {args.resolution}, {args.affinity} affinity, {args.angular} angular term, "
-             f"k = {args.k}, seed {args.seed}")
-    summary = summarise(rows, human, title, chosen_k=args.k == "auto")
-    write_per_model(args.out / "per_model.tsv", rows)
-    with atomic_open(args.out / "summary.md") as handle:
-        handle.write(summary)
-    print(summary)
-    return 0 if all("error" not in r for r in rows) else 1

@@ -25,14 +25,18 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components, dijkstra
 
-from .errors import ParameterError
 from .mesh import Mesh
+from .validation import check_choice
 
 #: Local distances are floored at this fraction of their mean: scipy's graph routines treat a
 #: zero weight as a missing edge.
 _MIN_RELATIVE_DISTANCE = 1e-6
 #: Angular terms of the local distance (see the module docstring).
 ANGULAR_TERMS = ("angle", "cosine")
+#: Default geodesic weight ``delta`` and convex-edge weight ``eta`` of the local distance (the
+#: pipeline's defaults, :class:`multinmf.params.Params`).
+DELTA = 0.03
+ETA = 0.15
 
 
 @dataclass(frozen=True, eq=False)
@@ -157,8 +161,44 @@ def dual_graph(mesh: Mesh) -> DualGraph:
     return DualGraph(pairs[order], shared[order], m)
 
 
+def shared_edge_lengths(mesh: Mesh, graph: DualGraph) -> np.ndarray:
+    """(e,) float64 length of the mesh edge shared by each dual-graph pair."""
+    a, b = graph.edge_vertices.T
+    d = mesh.vertices[a] - mesh.vertices[b]
+    return np.sqrt(np.einsum("ij,ij->i", d, d))
+
+
+def edge_bend(mesh: Mesh, pairs: np.ndarray, eta: float, angular: str) -> np.ndarray:
+    """Weighted angular term ``eta_ij * b(theta_ij)`` of face pairs (see the module docstring).
+
+    An edge is concave when the faces turn towards each other, ``(c_j - c_i) . (n_i - n_j) > 0``;
+    it weighs 1, a convex edge ``eta``. ``b`` is the dihedral angle θ between the face normals
+    in radians (``angular="angle"``) or ``1 - cos θ`` (``"cosine"``).
+
+    Parameters
+    ----------
+    mesh : Mesh
+    pairs : (e, 2) int array
+        Face pairs sharing an edge.
+    eta : float
+    angular : {"angle", "cosine"}
+
+    Returns
+    -------
+    (e,) float64 array
+        Non-negative bends.
+    """
+    check_choice("angular", angular, ANGULAR_TERMS)
+    i, j = pairs.T
+    c, n = mesh.face_centroids, mesh.face_normals
+    concave = np.einsum("ij,ij->i", c[j] - c[i], n[i] - n[j]) > 0
+    cosine = np.einsum("ij,ij->i", n[i], n[j])
+    bend = np.arccos(np.clip(cosine, -1.0, 1.0)) if angular == "angle" else 1.0 - cosine
+    return np.where(concave, 1.0, eta) * bend
+
+
 def local_distances(
-    mesh: Mesh, graph: DualGraph, delta: float = 0.03, eta: float = 0.15, angular: str = "angle"
+    mesh: Mesh, graph: DualGraph, delta: float = DELTA, eta: float = ETA, angular: str = "angle"
 ) -> np.ndarray:
     """Local distance of every dual-graph edge.
 
@@ -167,9 +207,9 @@ def local_distances(
     mesh : Mesh
     graph : DualGraph
     delta : float
-        Weight of the geodesic term, in [0, 1] (default 0.03).
+        Weight of the geodesic term, in [0, 1].
     eta : float
-        Weight of the angular term on convex edges (concave edges weigh 1), default 0.15.
+        Weight of the angular term on convex edges (concave edges weigh 1).
     angular : {"angle", "cosine"}
         Angular term: the dihedral angle θ in radians, or ``1 - cos θ`` (see the module docstring).
 
@@ -178,18 +218,14 @@ def local_distances(
     (e,) float64 array
         Dimensionless distances (each term is divided by its mean), strictly positive.
     """
-    if angular not in ANGULAR_TERMS:
-        raise ParameterError(f"angular must be one of {', '.join(ANGULAR_TERMS)}; got {angular!r}")
+    check_choice("angular", angular, ANGULAR_TERMS)
     if len(graph.pairs) == 0:
         return np.zeros(0)
     i, j = graph.pairs.T
-    c, n = mesh.face_centroids, mesh.face_normals
+    c = mesh.face_centroids
     midpoint = 0.5 * (mesh.vertices[graph.edge_vertices[:, 0]] + mesh.vertices[graph.edge_vertices[:, 1]])
     geod = np.linalg.norm(c[i] - midpoint, axis=1) + np.linalg.norm(midpoint - c[j], axis=1)
-    concave = np.einsum("ij,ij->i", c[j] - c[i], n[i] - n[j]) > 0
-    cosine = np.einsum("ij,ij->i", n[i], n[j])
-    bend = np.arccos(np.clip(cosine, -1.0, 1.0)) if angular == "angle" else 1.0 - cosine
-    ang = np.where(concave, 1.0, eta) * bend
+    ang = edge_bend(mesh, graph.pairs, eta, angular)
     dist = delta * _normalised(geod) + (1.0 - delta) * _normalised(ang)
     mean = dist.mean()
     return np.maximum(dist, _MIN_RELATIVE_DISTANCE * (mean if mean > 0 else 1.0))

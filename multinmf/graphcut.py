@@ -31,6 +31,7 @@ from numpy.typing import ArrayLike
 from scipy.sparse.csgraph import breadth_first_order, connected_components, maximum_flow
 
 from .errors import ParameterError
+from .validation import check_integer
 
 #: The flow through a node never exceeds the sum of its capacities, so keeping that sum below
 #: this bound keeps every quantity of the max-flow (edge flows, residuals) inside int32.
@@ -107,7 +108,7 @@ def alpha_expansion(
     else:
         labels = _validated_labels(labels, n, n_labels).copy()
     free = np.ones(n, bool) if fixed is None else ~_validated_fixed(fixed, n)
-    _validate_max_cycles(max_cycles)
+    check_integer("max_cycles", max_cycles, 0)
     if n_labels == 1:
         return labels
 
@@ -148,7 +149,7 @@ def alpha_expansion_by_parts(
     n, n_labels = unary.shape
     labels = _validated_labels(labels, n, n_labels).copy()
     free = ~_validated_fixed(fixed, n)
-    _validate_max_cycles(max_cycles)
+    check_integer("max_cycles", max_cycles, 0)
     if n_labels == 1 or max_cycles == 0 or not free.any():
         return labels
     parts = list(_parts(unary, edges, weights, labels, free, max_cycles))
@@ -430,8 +431,3 @@ def _validated_fixed(fixed: ArrayLike, n: int) -> np.ndarray:
     if fixed.shape != (n,) or fixed.dtype != np.bool_:
         raise ParameterError(f"fixed must be an ({n},) bool mask, got shape {fixed.shape} dtype {fixed.dtype}")
     return fixed
-
-
-def _validate_max_cycles(max_cycles: int) -> None:
-    if isinstance(max_cycles, bool) or not isinstance(max_cycles, (int, np.integer)) or max_cycles < 0:
-        raise ParameterError(f"max_cycles must be a non-negative integer, got {max_cycles!r}")

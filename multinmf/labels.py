@@ -15,20 +15,17 @@ import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
-from .graph import DualGraph, local_distances
+from .graph import ETA, DualGraph, local_distances, shared_edge_lengths
 from .mesh import Mesh
+
+#: Default smallest region, as a fraction of the surface area (the pipeline's
+#: ``min_region_fraction``, :class:`multinmf.params.Params`).
+MIN_REGION_FRACTION = 0.005
 
 
 def argmax_labels(memberships: np.ndarray) -> np.ndarray:
     """(k, m) memberships -> (m,) int64 label of the largest membership of each face."""
     return np.argmax(memberships, axis=0).astype(np.int64)
-
-
-def shared_edge_lengths(mesh: Mesh, graph: DualGraph) -> np.ndarray:
-    """(e,) float64 length of the mesh edge shared by each dual-graph pair."""
-    a, b = graph.edge_vertices.T
-    d = mesh.vertices[a] - mesh.vertices[b]
-    return np.sqrt(np.einsum("ij,ij->i", d, d))
 
 
 #: Radius of the disc over which :func:`cut_concavity` averages the bend, as a fraction of the
@@ -37,7 +34,7 @@ def shared_edge_lengths(mesh: Mesh, graph: DualGraph) -> np.ndarray:
 SCORE_RADIUS = 0.06
 
 
-def cut_concavity(labels: np.ndarray, mesh: Mesh, graph: DualGraph, eta: float = 0.15,
+def cut_concavity(labels: np.ndarray, mesh: Mesh, graph: DualGraph, eta: float = ETA,
                   angular: str = "angle", radius: float = SCORE_RADIUS) -> float:
     """How closely the cuts between regions follow concave creases (the minima rule), measured at a
     fixed scale so that the same shape scores alike at any face count.
@@ -265,7 +262,7 @@ def finalize_labels(
     graph: DualGraph,
     *,
     split: bool = True,
-    min_region_fraction: float = 0.005,
+    min_region_fraction: float = MIN_REGION_FRACTION,
 ) -> np.ndarray:
     """Apply the region post-processing to raw labels.
 

@@ -27,6 +27,8 @@ import numpy.typing as npt
 import scipy.sparse as sp
 from scipy.sparse.csgraph import dijkstra
 
+from .errors import ParameterError
+
 __all__ = [
     "compare",
     "face_areas",
@@ -42,14 +44,14 @@ def _labels(labels: npt.ArrayLike, m: int | None = None, name: str = "labels") -
     """Validate a label array and relabel it to ``0..k-1`` (int64)."""
     arr = np.asarray(labels)
     if arr.ndim != 1:
-        raise ValueError(f"{name} must be a 1-D array of face labels, got shape {arr.shape}")
+        raise ParameterError(f"{name} must be a 1-D array of face labels, got shape {arr.shape}")
     if m is not None and arr.shape[0] != m:
-        raise ValueError(f"{name} must have one label per face ({m}), got {arr.shape[0]}")
+        raise ParameterError(f"{name} must have one label per face ({m}), got {arr.shape[0]}")
     if arr.size == 0:
-        raise ValueError(f"{name} is empty")
+        raise ParameterError(f"{name} is empty")
     if not (np.issubdtype(arr.dtype, np.integer) or np.issubdtype(arr.dtype, np.bool_)):
         if not np.issubdtype(arr.dtype, np.floating) or np.any(arr != np.round(arr)):
-            raise ValueError(f"{name} must hold integer labels, got dtype {arr.dtype}")
+            raise ParameterError(f"{name} must hold integer labels, got dtype {arr.dtype}")
     return np.unique(arr, return_inverse=True)[1].astype(np.int64).ravel()
 
 
@@ -63,11 +65,11 @@ def _mesh(V: npt.ArrayLike, F: npt.ArrayLike) -> tuple[np.ndarray, np.ndarray]:
     V = np.asarray(V, dtype=np.float64)
     F = np.asarray(F)
     if V.ndim != 2 or V.shape[1] != 3:
-        raise ValueError(f"V must have shape (n, 3), got {V.shape}")
+        raise ParameterError(f"V must have shape (n, 3), got {V.shape}")
     if F.ndim != 2 or F.shape[1] != 3 or not np.issubdtype(F.dtype, np.integer):
-        raise ValueError(f"F must be an integer array of shape (m, 3), got {F.dtype} {F.shape}")
+        raise ParameterError(f"F must be an integer array of shape (m, 3), got {F.dtype} {F.shape}")
     if F.size and (F.min() < 0 or F.max() >= V.shape[0]):
-        raise ValueError("F holds vertex indices outside 0..len(V)-1")
+        raise ParameterError("F holds vertex indices outside 0..len(V)-1")
     return V, F.astype(np.int64)
 
 
@@ -88,7 +90,7 @@ def _contingency(a: np.ndarray, b: np.ndarray, areas: np.ndarray | None = None):
 def _areas(areas: npt.ArrayLike, m: int) -> np.ndarray:
     w = np.asarray(areas, dtype=np.float64)
     if w.shape != (m,):
-        raise ValueError(f"areas must have shape ({m},), got {w.shape}")
+        raise ParameterError(f"areas must have shape ({m},), got {w.shape}")
     return w
 
 

@@ -11,18 +11,21 @@ resolution is linear in the face count.
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
-from typing import Callable
+from typing import Callable, Sequence
 
 import numpy as np
 from scipy.spatial import cKDTree
 
-from .affinity import Timer, prepare_affinities
-from .graph import DualGraph, dual_graph
+from .affinity import AffinityProblem
+from .decimate import decimate
+from .factorize import best_factorization, resolve_k
+from .graph import DualGraph
 from .labels import absorb_fragments, argmax_labels, finalize_labels
-from .mesh import Mesh, decimate
+from .mesh import Mesh
+from .params import Params
+from .progress import Timer
 from .refine import refine_boundaries
-from .errors import ParameterError
-from .segment import AUTO_K, Params, Segmentation, best_factorization, make_segmentation, resolve_k
+from .result import Segmentation, make_segmentation
 
 #: A kept component is never decimated below this many faces.
 MIN_COMPONENT_FACES = 24
@@ -105,39 +108,29 @@ def _mean_edge_length(mesh: Mesh) -> float:
     return float(lengths.mean())
 
 
-def segment_multires(mesh: Mesh, ks: list[int], params: Params, map_patches: Callable = map) -> list[Segmentation]:
-    """Segment ``mesh`` once per k through a shared proxy and affinity.
+def segment_with_proxy(mesh: Mesh, graph: DualGraph, proxy: Proxy, problems: Sequence[AffinityProblem], k: int | str,
+                       params: Params, shared_timings: dict[str, float], map_patches: Callable = map) -> Segmentation:
+    """Segment ``mesh`` with ``k`` parts through its proxy's prepared affinity problems.
 
     Parameters
     ----------
-    mesh : Mesh
-    ks : list of int
-        Values of k; each must not exceed the proxy's face count.
+    mesh, graph : Mesh, DualGraph
+        The full-resolution mesh and its dual graph.
+    proxy : Proxy
+        From :func:`build_proxy`.
+    problems : sequence of AffinityProblem
+        The candidate affinities of ``proxy.mesh``.
+    k : int or "auto"
     params : Params
+    shared_timings : dict
+        Seconds of the k-independent stages (graph, proxy, proxy affinity), reported first.
     map_patches : callable
         ``map``-like engine for the refinement's patch problems (see :func:`refine_boundaries`).
 
     Returns
     -------
-    list of Segmentation
+    Segmentation
     """
-    timer = Timer()
-    with timer.stage("graph"):
-        graph = dual_graph(mesh)
-    with timer.stage("proxy"):
-        proxy = build_proxy(mesh, graph, params.proxy_faces, params.min_region_fraction)
-    for k in ks:
-        if k != AUTO_K and k > proxy.mesh.n_faces:
-            raise ParameterError(f"n_segments={k} exceeds the {proxy.mesh.n_faces} faces of the proxy; "
-                                 f"raise --proxy-faces")
-    problems = prepare_affinities(proxy.mesh, **params.affinity_options(), max_memory=params.max_memory,
-                                  progress=params.progress)
-    shared = {**timer.seconds, **{f"proxy_{name}": s for name, s in problems[0].timings.items()}}
-    info = {"proxy_faces": proxy.mesh.n_faces, "proxy_edge_length": proxy.edge_length}
-    return [_segment_k(mesh, graph, proxy, problems, k, params, shared, info, map_patches) for k in ks]
-
-
-def _segment_k(mesh, graph, proxy, problems, k, params, shared_timings, info, map_patches) -> Segmentation:
     timer = Timer()
     with timer.stage("choose_k"):
         k = resolve_k(problems[0], k)
@@ -148,7 +141,6 @@ def _segment_k(mesh, graph, proxy, problems, k, params, shared_timings, info, ma
 
     with timer.stage(params.method):
         problem, factors, proxy_labels = best_factorization(problems, k, params, proxy_labels_of)
-    info = {**info, "chosen_affinity": problem.kind}
     with timer.stage("projection"):
         labels = proxy_labels[proxy.nearest]
         memberships = factors.memberships[:, proxy.nearest]
@@ -161,5 +153,7 @@ def _segment_k(mesh, graph, proxy, problems, k, params, shared_timings, info, ma
     with timer.stage("labels"):
         labels = finalize_labels(labels, mesh, graph, split=params.split_regions,
                                  min_region_fraction=params.min_region_fraction)
+    info = {"proxy_faces": proxy.mesh.n_faces, "proxy_edge_length": proxy.edge_length,
+            "chosen_affinity": problem.kind, "band_faces": band_faces}
     return make_segmentation(mesh, labels, factors, k, {**shared_timings, **timer.seconds}, params,
-                             memberships=memberships, info={**info, "band_faces": band_faces})
+                             memberships=memberships, info=info)

@@ -54,7 +54,6 @@ sparsity) for a 30k-face Markov matrix.
 
 from __future__ import annotations
 
-import numbers
 import warnings
 from dataclasses import dataclass
 from typing import Literal
@@ -62,6 +61,9 @@ from typing import Literal
 import numpy as np
 import scipy.linalg
 from scipy.sparse.linalg import LinearOperator, svds
+
+from .errors import ParameterError
+from .validation import check_choice, check_integer, check_non_negative
 
 __all__ = [
     "NMFResult",
@@ -220,9 +222,9 @@ def _scan(A: np.ndarray, rs: np.ndarray | None) -> tuple[float, float]:
         rsum[i0 : i0 + step] = blk.sum(axis=1)
         amin = min(amin, float(blk.min())) if blk.size else amin
     if not (np.all(np.isfinite(sq)) and np.all(np.isfinite(rsum))):
-        raise ValueError("A must contain only finite values")
+        raise ParameterError("A must contain only finite values")
     if amin < 0:
-        raise ValueError(f"A must be non-negative (min entry {amin:g})")
+        raise ParameterError(f"A must be non-negative (min entry {amin:g})")
     if rs is None:
         return float(sq.sum()), float(rsum.sum())
     return float(np.dot(rs * rs, sq)), float(np.dot(rs, rsum))
@@ -236,9 +238,9 @@ def _scan(A: np.ndarray, rs: np.ndarray | None) -> tuple[float, float]:
 def _check_A(A) -> np.ndarray:
     A = np.asarray(A)
     if A.ndim != 2:
-        raise ValueError(f"A must be a 2-D array, got shape {A.shape}")
+        raise ParameterError(f"A must be a 2-D array, got shape {A.shape}")
     if A.shape[0] < 1 or A.shape[1] < 1:
-        raise ValueError(f"A must be non-empty, got shape {A.shape}")
+        raise ParameterError(f"A must be non-empty, got shape {A.shape}")
     if A.dtype not in (np.float32, np.float64):
         A = A.astype(np.float32)
     return A
@@ -249,45 +251,28 @@ def _check_row_scale(row_scale, n: int) -> np.ndarray | None:
         return None
     rs = np.asarray(row_scale, dtype=np.float64)
     if rs.shape != (n,):
-        raise ValueError(f"row_scale must have shape ({n},), got {rs.shape}")
+        raise ParameterError(f"row_scale must have shape ({n},), got {rs.shape}")
     if not np.all(np.isfinite(rs)):
-        raise ValueError("row_scale must be finite (zero rows of A give 1/0 = inf)")
+        raise ParameterError("row_scale must be finite (zero rows of A give 1/0 = inf)")
     if np.any(rs < 0):
-        raise ValueError("row_scale must be non-negative")
+        raise ParameterError("row_scale must be non-negative")
     return rs
-
-
-def _check_nonneg_real(value, name: str) -> float:
-    if isinstance(value, bool) or not isinstance(value, numbers.Real):
-        raise ValueError(f"{name} must be a non-negative finite real, got {value!r}")
-    v = float(value)
-    if not np.isfinite(v) or v < 0:
-        raise ValueError(f"{name} must be a non-negative finite real, got {value!r}")
-    return v
-
-
-def _check_int(value, name: str, lo: int) -> int:
-    if isinstance(value, bool) or not isinstance(value, numbers.Integral):
-        raise ValueError(f"{name} must be an integer, got {value!r}")
-    if int(value) < lo:
-        raise ValueError(f"{name} must be >= {lo}, got {value!r}")
-    return int(value)
 
 
 def _check_factors(W, H, n: int, m: int, k: int | None = None) -> tuple[np.ndarray, np.ndarray]:
     W = np.asarray(W, dtype=np.float64)
     H = np.asarray(H, dtype=np.float64)
     if W.ndim != 2 or H.ndim != 2:
-        raise ValueError("W and H must be 2-D arrays")
+        raise ParameterError("W and H must be 2-D arrays")
     kk = W.shape[1] if k is None else k
     if W.shape != (n, kk) or H.shape != (kk, m):
-        raise ValueError(
+        raise ParameterError(
             f"W and H must have shapes ({n}, {kk}) and ({kk}, {m}); got {W.shape} and {H.shape}"
         )
     if not (np.all(np.isfinite(W)) and np.all(np.isfinite(H))):
-        raise ValueError("W and H must be finite")
+        raise ParameterError("W and H must be finite")
     if W.min(initial=0.0) < 0 or H.min(initial=0.0) < 0:
-        raise ValueError("W and H must be non-negative")
+        raise ParameterError("W and H must be non-negative")
     return W, H
 
 
@@ -431,7 +416,7 @@ def nnls_bpp(
         CtB = CtB[:, None]
     k, r = CtB.shape
     if CtC.shape != (k, k):
-        raise ValueError(f"CtC must have shape ({k}, {k}), got {CtC.shape}")
+        raise ParameterError(f"CtC must have shape ({k}, {k}), got {CtC.shape}")
     if max_iter is None:
         max_iter = 5 * k + 20
 
@@ -596,11 +581,11 @@ def objective(
     A = _check_A(A)
     n, m = A.shape
     rs = _check_row_scale(row_scale, n)
-    lam = _check_nonneg_real(sparsity, "sparsity")
-    mu = _check_nonneg_real(mu, "mu")
+    lam = check_non_negative("sparsity", sparsity)
+    mu = check_non_negative("mu", mu)
     W, H = _check_factors(W, H, n, m)
     if symmetric and n != m:
-        raise ValueError("symmetric=True requires a square A")
+        raise ParameterError("symmetric=True requires a square A")
     op = _ImplicitS(A, rs, bool(symmetric))
     normS2, _ = _scan(A, rs)
     Wt = np.ascontiguousarray(W.T)
@@ -787,34 +772,33 @@ def sparse_nmf(
     # ---------------- validation (cheap checks first)
     A = _check_A(A)
     n, m = A.shape
-    k = _check_int(k, "k", 1)
+    k = check_integer("k", k, 1)
     if k > min(n, m):
-        raise ValueError(f"k must be <= min(n, m) = {min(n, m)}, got {k}")
-    if solver not in SOLVERS:
-        raise ValueError(f"solver must be one of {SOLVERS}, got {solver!r}")
-    lam = None if sparsity is None else _check_nonneg_real(sparsity, "sparsity")
-    mu_ = None if mu is None else _check_nonneg_real(mu, "mu")
-    max_iter = _check_int(max_iter, "max_iter", 0)
-    tol = _check_nonneg_real(tol, "tol")
+        raise ParameterError(f"k must be <= min(n, m) = {min(n, m)}, got {k}")
+    check_choice("solver", solver, SOLVERS)
+    lam = None if sparsity is None else check_non_negative("sparsity", sparsity)
+    mu_ = None if mu is None else check_non_negative("mu", mu)
+    max_iter = check_integer("max_iter", max_iter, 0)
+    tol = check_non_negative("tol", tol)
     if isinstance(init, str):
         if init not in INITS:
-            raise ValueError(f"init must be one of {INITS} or a (W0, H0) tuple, got {init!r}")
+            raise ParameterError(f"init must be one of {INITS} or a (W0, H0) tuple, got {init!r}")
         W0 = H0 = None
     else:
         try:
             W0, H0 = init
         except (TypeError, ValueError):
-            raise ValueError("init must be 'nndsvd', 'random', 'kmeans' or a (W0, H0) tuple") from None
+            raise ParameterError("init must be 'nndsvd', 'random', 'kmeans' or a (W0, H0) tuple") from None
         W0, H0 = _check_factors(W0, H0, n, m, k)
     symmetric = bool(symmetric)
     if symmetric:
         if n != m:
-            raise ValueError(f"symmetric=True requires a square A, got shape {A.shape}")
+            raise ParameterError(f"symmetric=True requires a square A, got shape {A.shape}")
         chk = np.random.default_rng(12345)
         ii = chk.integers(0, n, size=256)
         jj = chk.integers(0, n, size=256)
         if not np.allclose(A[ii, jj], A[jj, ii], rtol=1e-5, atol=0):
-            raise ValueError("symmetric=True but A is not symmetric")
+            raise ParameterError("symmetric=True but A is not symmetric")
     rs = _check_row_scale(row_scale, n)
     normS2, sumS = _scan(A, rs)  # also checks finite / non-negative
 

@@ -23,9 +23,10 @@ from scipy.sparse.csgraph import connected_components, dijkstra
 from scipy.spatial import cKDTree
 
 from .affinity import prepare_affinity
-from .graph import DualGraph
+from .decimate import decimate
+from .graph import DualGraph, edge_bend
 from .graphcut import alpha_expansion_by_parts
-from .mesh import Mesh, decimate
+from .mesh import Mesh
 from .nmf import MEMBERSHIP_EPS, normalize_memberships, sparse_nmf
 
 #: Patch cells are this many proxy edge lengths wide.
@@ -35,6 +36,9 @@ MIN_PATCH_FACES = 12
 #: Patches are cut from a band this many times wider than the refined one, so that each side
 #: of the boundary is well represented in the patch's own affinity.
 PATCH_CONTEXT = 3.0
+#: Angular term of the graph cut's smoothness cost: ``1 - cos θ`` whatever ``angular`` the local
+#: distance uses, as when the refinement's defaults were measured (changing it changes labels).
+CUT_ANGULAR = "cosine"
 
 
 @dataclass(frozen=True, eq=False)
@@ -141,17 +145,14 @@ def patch_problems(mesh: Mesh, labels: np.ndarray, memberships: np.ndarray, patc
 
 def boundary_weights(mesh: Mesh, graph: DualGraph, pairs: np.ndarray, edge_vertices: np.ndarray,
                      scale: float, eta: float) -> np.ndarray:
-    """Cost of cutting each pair: edge length / ``scale`` times ``exp(-angle term / its mean)``.
+    """Cost of cutting each pair: edge length / ``scale`` times ``exp(-bend / its mean)``.
 
-    The angle term is ``eta_e (1 - n_i . n_j)`` with ``eta_e = 1`` on concave edges and ``eta``
-    on convex ones, as in the local distance, so cuts are cheap along concave creases.
+    The bend is :func:`multinmf.graph.edge_bend` with :data:`CUT_ANGULAR`, concave edges weighing
+    1 and convex ones ``eta`` as in the local distance, so cuts are cheap along concave creases.
     """
-    i, j = pairs.T
-    c, n = mesh.face_centroids, mesh.face_normals
     V = mesh.vertices
     length = np.linalg.norm(V[edge_vertices[:, 0]] - V[edge_vertices[:, 1]], axis=1)
-    concave = np.einsum("ij,ij->i", c[j] - c[i], n[i] - n[j]) > 0
-    bend = np.where(concave, 1.0, eta) * (1.0 - np.einsum("ij,ij->i", n[i], n[j]))
+    bend = edge_bend(mesh, pairs, eta, CUT_ANGULAR)
     mean_bend = bend.mean() if len(bend) else 0.0
     crease = np.exp(-bend / mean_bend) if mean_bend > 0 else np.ones_like(bend)
     return length / scale * crease
@@ -206,7 +207,7 @@ def _patch_nmf(mesh, graph, labels, memberships, band, scale, params, map_patche
     patch = band_patches(mesh, graph, context, PATCH_CELL_EDGES * scale)
     options = dict(affinity=params.affinity, sigma=None, delta=params.delta, eta=params.eta,
                    angular=params.angular, area_weighted=params.area_weighted,
-                   solver=params.solver, seed=params.seed, patch_faces=params.patch_faces)
+                   solver=params.solver, seed=params.random_state, patch_faces=params.patch_faces)
     jobs = list(patch_problems(mesh, labels, memberships, patch, options))
     for (faces, present, _), refined in zip(jobs, map_patches(solve_patch, [job[2] for job in jobs])):
         block = np.full((memberships.shape[0], len(faces)), MEMBERSHIP_EPS, dtype=np.float32)
@@ -237,7 +238,7 @@ def refine_boundaries(mesh: Mesh, graph: DualGraph, labels: np.ndarray, membersh
     map_patches : callable
         ``map(function, problems)``-like: returns the results in order. Solves the patch-local
         NMF problems and the band's graph-cut parts; every problem is a pure function of its
-        inputs, so any engine (e.g. :class:`multinmf.batch.ClusterMap` on Dask) gives the same
+        inputs, so any engine (e.g. :class:`multinmf.cluster.ClusterMap` on Dask) gives the same
         labels as the default ``map``.
 
     Returns

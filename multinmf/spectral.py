@@ -15,7 +15,6 @@ any mesh on which ARPACK fails, use a dense ``scipy.linalg.eigh`` of one float64
 
 from __future__ import annotations
 
-import numbers
 import warnings
 from dataclasses import dataclass
 
@@ -24,9 +23,10 @@ import scipy.linalg
 from scipy.sparse.linalg import ArpackError, ArpackNoConvergence, LinearOperator, eigsh
 from sklearn.cluster import KMeans
 
-from .affinity import _row_blocks, degrees
+from .affinity import degrees, row_blocks
 from .errors import ParameterError
 from .nmf import MEMBERSHIP_EPS, normalize_memberships
+from .validation import MAX_SEED, check_integer
 
 __all__ = ["SpectralResult", "spectral_segmentation", "eigengap_k", "DENSE_MAX_FACES"]
 
@@ -98,11 +98,11 @@ def spectral_segmentation(A: np.ndarray, k: int, *, seed: int = 0, n_init: int =
     """
     A, d = _check_affinity(A)
     m = len(A)
-    k = _check_int("k", k, 1)
+    k = check_integer("k", k, 1)
     if k > m:
         raise ParameterError(f"k={k} exceeds the number of faces ({m})")
-    seed = _check_int("seed", seed, 0)
-    n_init = _check_int("n_init", n_init, 1)
+    seed = check_integer("seed", seed, 0, MAX_SEED)
+    n_init = check_integer("n_init", n_init, 1)
     eigenvalues, vectors = _top_eigenpairs(A, d, k, seed)
     embedding = _unit_rows(vectors).astype(np.float32)
     kmeans = KMeans(n_clusters=k, n_init=n_init, random_state=seed).fit(embedding)
@@ -133,8 +133,8 @@ def eigengap_k(A: np.ndarray, k_max: int = 12, k_min: int = 2) -> int:
         descending, 1-based); the smallest such ``k`` on ties.
     """
     A, d = _check_affinity(A)
-    k_min = _check_int("k_min", k_min, 1)
-    k_max = _check_int("k_max", k_max, k_min)
+    k_min = check_integer("k_min", k_min, 1)
+    k_max = check_integer("k_max", k_max, k_min)
     if k_max >= len(A):
         raise ParameterError(f"k_max={k_max} must be smaller than the number of faces ({len(A)})")
     eigenvalues = _top_eigenpairs(A, d, k_max + 1, seed=0, vectors=False)[0]
@@ -222,14 +222,14 @@ def _check_affinity(A) -> tuple[np.ndarray, np.ndarray]:
     if A.dtype not in (np.float32, np.float64):
         A = A.astype(np.float32)
     largest = 0.0
-    for rows in _row_blocks(len(A), A.shape[1]):
+    for rows in row_blocks(len(A), A.shape[1]):
         block = A[rows]
         if not np.all(np.isfinite(block)):
             raise ParameterError("A must be finite")
         if block.min() < 0:
             raise ParameterError(f"A must be non-negative (min entry {block.min():g})")
         largest = max(largest, float(block.max()))
-    for rows in _row_blocks(len(A), A.shape[1]):
+    for rows in row_blocks(len(A), A.shape[1]):
         if np.max(np.abs(A[rows] - A[:, rows].T)) > SYMMETRY_RTOL * largest:
             raise ParameterError("A must be symmetric")
     d = degrees(A)
@@ -238,11 +238,3 @@ def _check_affinity(A) -> tuple[np.ndarray, np.ndarray]:
         raise ParameterError(f"A has {len(empty)} rows summing to zero (first: row {empty[0]}); "
                              "every face needs a positive affinity, at least to itself")
     return A, d
-
-
-def _check_int(name: str, value, lowest: int) -> int:
-    if isinstance(value, bool) or not isinstance(value, numbers.Integral):
-        raise ParameterError(f"{name} must be an integer, got {value!r}")
-    if value < lowest:
-        raise ParameterError(f"{name} must be at least {lowest}, got {value}")
-    return int(value)

@@ -8,10 +8,13 @@ import pytest
 from multinmf import datasets
 from multinmf.affinity import ADAPTIVE, prepare_affinities, prepare_affinity
 from multinmf.errors import MemoryBudgetError, ParameterError
+from multinmf.formats import as_mesh
 from multinmf.graph import dual_graph, full_distance_bytes
 from multinmf.labels import cut_concavity
-from multinmf.mesh import as_mesh, from_arrays
-from multinmf.segment import Params, best_factorization, segment, segmentation_score
+from multinmf.mesh import from_arrays
+from multinmf import segment
+from multinmf.factorize import best_factorization, segmentation_score
+from multinmf.params import Params
 
 from conftest import grid
 

@@ -9,15 +9,20 @@ import json
 import os
 import shutil
 import subprocess
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 import psutil
 import pytest
 
-from multinmf import datasets, io
-from multinmf.batch import (MANIFEST, add_batch_parser, collect_inputs, completed_record, run_batch,
-                            start_local_cluster)
+from multinmf import datasets
+from multinmf.batch import MANIFEST, collect_inputs, completed_record
+from multinmf.cli import cmd_batch
+from multinmf.cluster import start_local_cluster
+from multinmf.formats.off import write_off
+from multinmf.formats.seg import read_seg
+from multinmf.outputs import OutputSet
 from multinmf.errors import ParameterError
 
 K = 4
@@ -28,7 +33,7 @@ GOOD = {"meshes/a/table.off": "table", "meshes/b/table.off": "starfish",
 
 def parse(argv: list[str]) -> argparse.Namespace:
     parser = argparse.ArgumentParser(prog="multinmf")
-    add_batch_parser(parser.add_subparsers(dest="command", required=True))
+    cmd_batch.add_parser(parser.add_subparsers(dest="command", required=True))
     return parser.parse_args(["batch", *argv])
 
 
@@ -40,7 +45,7 @@ def batch(argv: list[str], cwd: Path | None = None) -> tuple[int, str]:
         if cwd is not None:
             os.chdir(cwd)
         with contextlib.redirect_stderr(err):
-            code = run_batch(parse(argv))
+            code = cmd_batch.run(parse(argv))
     finally:
         os.chdir(old)
     return code, err.getvalue()
@@ -57,7 +62,7 @@ def by_input(data: dict) -> dict[str, dict]:
 def write_mesh(path: Path, shape: str, n_faces: int = 1000) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     s = datasets.make(shape, n_faces)
-    io.write_off(path, s.vertices, s.faces)
+    write_off(path, s.vertices, s.faces)
 
 
 @pytest.fixture(scope="module")
@@ -83,14 +88,14 @@ def first_run(corpus):
 
 
 def seg_files(out: Path) -> dict[str, np.ndarray]:
-    return {p.relative_to(out).as_posix(): io.read_seg(p) for p in sorted(out.rglob("*.seg"))}
+    return {p.relative_to(out).as_posix(): read_seg(p) for p in sorted(out.rglob("*.seg"))}
 
 
 def test_batch_done_failed_manifest(first_run):
     out, code, err, data = first_run
     assert code == 1
     assert data["counts"] == {"total": 6, "done": 5, "failed": 1, "pending": 0, "reused": 0}
-    assert data["k"] == K and data["params"]["seed"] == 0
+    assert data["k"] == K and data["params"]["random_state"] == 0
     entries = by_input(data)
     bad = entries["../meshes/corrupt.off"]
     assert bad["status"] == "failed" and "corrupt.off" in bad["error"] and "truncated" in bad["error"]
@@ -99,7 +104,7 @@ def test_batch_done_failed_manifest(first_run):
         if entry is bad:
             continue
         assert entry["status"] == "done" and entry["error"] is None and entry["seconds"] > 0
-        labels = io.read_seg(out / entry["outputs"]["seg"])
+        labels = read_seg(out / entry["outputs"]["seg"])
         assert entry["n_faces"] == len(labels) and entry["n_regions"] == labels.max() + 1
         summary = json.loads((out / entry["outputs"]["json"]).read_text())
         assert summary["k"] == K and summary["batch"]["n_faces"] == len(labels)
@@ -122,7 +127,7 @@ def test_hostile_names_stay_inside_out(first_run, corpus):
     assert sorted(p.name for p in corpus.iterdir()) == ["meshes", "work", "x.off"]
     assert all(p.name.startswith("out") for p in (corpus / "work").iterdir())  # out, out_rerun, ...
     # same base name in two folders: two different results
-    a, b = io.read_seg(out / "meshes/a/table.seg"), io.read_seg(out / "meshes/b/table.seg")
+    a, b = read_seg(out / "meshes/a/table.seg"), read_seg(out / "meshes/b/table.seg")
     assert len(a) != len(b) or not np.array_equal(a, b)
 
 
@@ -161,23 +166,31 @@ def test_collect_inputs_names(tmp_path, monkeypatch):
     (["--tls-ca-file", "ca.pem"], "need --scheduler"),
     (["--scheduler", "tcp://127.0.0.1:1", "--tls-ca-file", "ca.pem", "--tls-cert", "c.pem"], "tls://"),
     (["--scheduler", "tls://127.0.0.1:1", "--tls-ca-file", "missing.pem", "--tls-cert", "c.pem"], "not found"),
-    (["--proxy-faces", "10"], "proxy_faces"),
 ])
 def test_usage_errors(corpus, tmp_path, argv, message):
     with pytest.raises(ParameterError, match=message):
-        run_batch(parse([str(corpus / "x.off"), "--out", str(tmp_path / "out"), "-k", "3", *argv]))
+        cmd_batch.run(parse([str(corpus / "x.off"), "--out", str(tmp_path / "out"), "-k", "3", *argv]))
+    assert not (tmp_path / "out").exists()
+
+
+def test_out_of_range_option_is_refused_before_any_work(corpus, tmp_path, capsys):
+    from multinmf.cli import main
+
+    assert main(["batch", str(corpus / "x.off"), "--out", str(tmp_path / "out"), "-k", "3",
+                 "--proxy-faces", "10"]) == 2
+    assert "--proxy-faces must be at least 50" in capsys.readouterr().err
     assert not (tmp_path / "out").exists()
 
 
 def test_completed_record_checks(first_run, corpus):
     out, *_ = first_run
     source = corpus / "meshes/a/table.off"
-    outputs = {kind: out / f"meshes/a/table.{kind}" for kind in ("ply", "seg", "json")}
+    outputs = OutputSet(*(out / f"meshes/a/table.{kind}" for kind in ("ply", "seg", "json")))
     params = first_run[3]["params"]
     assert completed_record(source, outputs, K, params) is not None
     assert completed_record(source, outputs, K + 1, params) is None
-    assert completed_record(source, outputs, K, {**params, "seed": 1}) is None
-    assert completed_record(source, {**outputs, "seg": out / "nowhere.seg"}, K, params) is None
+    assert completed_record(source, outputs, K, {**params, "random_state": 1}) is None
+    assert completed_record(source, replace(outputs, seg=out / "nowhere.seg"), K, params) is None
     assert completed_record(corpus / "x.off", outputs, K, params) is None  # another (or a changed) input
 
 
@@ -191,6 +204,21 @@ def own_cluster():
     yield cluster, client
     client.close()
     cluster.close()
+
+
+def test_a_k_list_gives_one_output_set_per_k_and_resumes(corpus, tmp_path, own_cluster):
+    cluster, _ = own_cluster
+    out = tmp_path / "out"
+    argv = [str(corpus / "x.off"), "--out", str(out), "-k", "3,4", "--scheduler", cluster.scheduler_address]
+    code, err = batch(argv)
+    assert code == 0, err
+    [entry] = manifest(out)["meshes"]
+    assert sorted(entry["outputs"]) == ["k3", "k4"] and manifest(out)["k"] == [3, 4]
+    for k in (3, 4):
+        summary = json.loads((out / entry["outputs"][f"k{k}"]["json"]).read_text())
+        assert summary["k"] == k and len(read_seg(out / f"x_k{k}.seg")) == summary["n_faces"]
+    code, err = batch(argv)
+    assert code == 0 and manifest(out)["counts"]["reused"] == 1
 
 
 def test_rerun_skips_done_and_redoes_partial_and_failed(first_run, corpus, tmp_path, own_cluster):
@@ -211,7 +239,7 @@ def test_rerun_skips_done_and_redoes_partial_and_failed(first_run, corpus, tmp_p
     assert entries["../meshes/b/table.off"]["status"] == "done" and not entries["../meshes/b/table.off"]["reused"]
     redone = {p for p in before if p.stat().st_mtime_ns != before[p]}
     assert redone == {copy / f"meshes/b/table.{ext}" for ext in ("ply", "seg", "json")}
-    assert np.array_equal(io.read_seg(partial), io.read_seg(out / "meshes/b/table.seg"))
+    assert np.array_equal(read_seg(partial), read_seg(out / "meshes/b/table.seg"))
     # a third run only retries the corrupt mesh; with it gone there is nothing left to do
     (corpus / "meshes/corrupt.off").rename(tmp_path / "corrupt.off")
     try:
@@ -281,7 +309,7 @@ def test_tls_scheduler(first_run, corpus, tmp_path):
         code, err = batch([str(corpus / "x.off"), "--out", str(out), "-k", str(K), "--scheduler",
                            cluster.scheduler_address, "--tls-ca-file", ca, "--tls-cert", cert, "--tls-key", key])
     assert code == 0, err
-    assert np.array_equal(io.read_seg(out / "x.seg"), io.read_seg(first_run[0] / "x.seg"))
+    assert np.array_equal(read_seg(out / "x.seg"), read_seg(first_run[0] / "x.seg"))
 
 
 def test_segment_patches_on_scheduler_give_identical_labels(own_cluster, tmp_path):
@@ -298,7 +326,7 @@ def test_segment_patches_on_scheduler_give_identical_labels(own_cluster, tmp_pat
     with get_task_stream(client) as stream:  # records every task the cluster runs meanwhile
         assert main([*common, "-o", str(tmp_path / "remote.ply"), "--seg", str(tmp_path / "remote.seg"),
                      "--scheduler", cluster.scheduler_address]) == 0
-    local, remote = io.read_seg(tmp_path / "local.seg"), io.read_seg(tmp_path / "remote.seg")
+    local, remote = read_seg(tmp_path / "local.seg"), read_seg(tmp_path / "remote.seg")
     assert len(np.unique(local)) >= 6 and np.array_equal(local, remote)
     ran = {task["key"].split("-")[0] for task in stream.data}
     assert ran == {"_solve_chunk"}  # the patches ran on the cluster's workers

@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 
 from multinmf.cli import main
-from multinmf.io import read_seg
-from multinmf.mesh import load_mesh
+from multinmf import load_mesh
+from multinmf.formats.seg import read_seg
 
 from conftest import shared_file
 
@@ -35,7 +35,7 @@ def test_segment_writes_every_output(starfish, tmp_path, capsys):
     labels = read_seg(tmp_path / "out.seg")
     assert len(labels) == 2000 and labels.min() == 0
     summary = json.loads((tmp_path / "out.json").read_text())
-    assert summary["k"] == 6 and summary["params"]["seed"] == 0 and summary["version"]
+    assert summary["k"] == 6 and summary["params"]["random_state"] == 0 and summary["version"]
     assert summary["params"]["affinity"] == "adaptive" and summary["chosen_affinity"] in ("gaussian", "local")
     assert summary["params"]["angular"] == "angle"
     assert sum(summary["region_sizes"]) == 2000 and {"load", "nmf", "write"} <= set(summary["timings"])
@@ -138,3 +138,42 @@ def test_real_meshes_give_connected_regions_without_fragments(name, min_regions,
         members = labels == region
         owner = np.unique(component[members])
         assert len(owner) == 1 and np.all(members[component == owner[0]]), f"region {region} is a fragment"
+
+
+SUBCOMMAND_ARGS = {"segment": ["m.off", "-k", "3", "-o", "o.ply"], "batch": ["meshes/", "--out", "o", "-k", "3"],
+                   "evaluate": ["--psb", "psb"]}
+
+
+def _expected_flag(name: str, default) -> str:
+    special = {"n_segments": "-k", "random_state": "--seed", "progress": "--quiet"}
+    if name in special:
+        return special[name]
+    dashed = name.replace("_", "-")
+    return f"--no-{dashed}" if default is True else f"--{dashed}"
+
+
+@pytest.mark.parametrize("command", sorted(SUBCOMMAND_ARGS))
+def test_every_estimator_parameter_is_a_flag_with_the_same_default(command):
+    from multinmf import NMFSegmenter
+    from multinmf.cli import build_parser
+    from multinmf.cli.options import pipeline_params
+
+    parser = build_parser()
+    [subparsers] = [a for a in parser._actions if isinstance(a, __import__("argparse")._SubParsersAction)]
+    flags = {option for action in subparsers.choices[command]._actions for option in action.option_strings}
+    params = NMFSegmenter().get_params()
+    assert {_expected_flag(name, default) for name, default in params.items()} <= flags
+    parsed = pipeline_params(parser.parse_args([command, *SUBCOMMAND_ARGS[command]]))
+    assert parsed == {**{k: v for k, v in params.items() if k != "n_segments"}, "progress": True}
+
+
+def test_k_lists_and_auto_are_accepted_by_segment_and_batch():
+    from multinmf.cli import build_parser
+
+    parser = build_parser()
+    for command in ("segment", "batch"):
+        argv = [a for a in SUBCOMMAND_ARGS[command] if a != "3"]
+        k_at = argv.index("-k") + 1
+        for text, ks in (("4,6,8", [4, 6, 8]), ("auto", ["auto"])):
+            assert parser.parse_args([command, *argv[:k_at], text, *argv[k_at:]]).k == ks
+    assert parser.parse_args(["evaluate", "--psb", "p", "-k", "auto"]).k == "auto"

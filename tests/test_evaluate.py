@@ -8,8 +8,9 @@ import pytest
 from multinmf import datasets
 from multinmf.cli import main
 from multinmf.evaluate import discover, evaluate_model, human_scores, segmenter
-from multinmf.io import write_off, write_seg
-from multinmf.mesh import load_mesh
+from multinmf import load_mesh
+from multinmf.formats.off import write_off
+from multinmf.formats.seg import write_seg
 
 
 @pytest.fixture(scope="module")

@@ -7,7 +7,8 @@ import pytest
 import trimesh
 
 from multinmf.errors import MeshError
-from multinmf.mesh import as_mesh, from_arrays, load_mesh
+from multinmf.formats import as_mesh, load_mesh
+from multinmf.mesh import from_arrays
 
 from conftest import grid, shared_file, tetrahedron
 

@@ -22,7 +22,7 @@ from hypothesis import strategies as st
 from threadpoolctl import threadpool_limits
 
 from multinmf import datasets
-from multinmf.mesh import as_mesh
+from multinmf.formats import as_mesh
 from multinmf.metrics import compare
 from multinmf.nmf import (
     DEFAULT_RHO,

@@ -7,8 +7,8 @@ import pytest
 from scipy.sparse.csgraph import connected_components
 
 from multinmf import datasets
+from multinmf.formats import as_mesh
 from multinmf.graph import dual_graph
-from multinmf.mesh import as_mesh
 from multinmf.metrics import compare
 from multinmf.multires import build_proxy
 from multinmf.refine import band_patches, boundary_band

@@ -25,14 +25,15 @@ from hypothesis import strategies as st
 from scipy.sparse.csgraph import connected_components
 from threadpoolctl import threadpool_limits
 
-from multinmf import __version__, datasets, io
+from multinmf import __version__, datasets
 from multinmf.cli import main
+from multinmf.formats import as_mesh, load_mesh, off
+from multinmf.formats.seg import read_seg
 from multinmf.graph import dual_graph
-from multinmf.io import read_seg
 from multinmf.labels import split_disconnected
-from multinmf.mesh import BYTES_PER_FACE, as_mesh, load_mesh
+from multinmf.mesh import BYTES_PER_FACE
 from multinmf.metrics import compare
-from multinmf.segment import segment
+from multinmf import segment
 
 IS_ROOT = hasattr(os, "geteuid") and os.geteuid() == 0
 ROOT_REASON = "running as root: permission bits do not stop root, so chmod cannot make this case"
@@ -289,9 +290,9 @@ BAD_INPUTS = [
     pytest.param(_good("-k", "321"), "n_segments=321 exceeds the number of faces", id="k-above-faces"),
     pytest.param(_good("-k", "200", "--proxy-faces", "50", "--resolution", "multires", name="big.off"),
                  r"n_segments=200 exceeds the 50 faces of the proxy; raise --proxy-faces", id="k-above-proxy-faces"),
-    pytest.param(_good("--delta", "2"), "delta must lie in", id="delta-above-one"),
-    pytest.param(_good("--seed", "-1"), "seed must be an integer >= 0", id="negative-seed"),
-    pytest.param(_good("--proxy-faces", "10"), "proxy_faces must be an integer >= 50", id="proxy-faces-too-small"),
+    pytest.param(_good("--delta", "2"), "--delta must lie in", id="delta-above-one"),
+    pytest.param(_good("--seed", "-1"), "--seed must be at least 0", id="negative-seed"),
+    pytest.param(_good("--proxy-faces", "10"), "--proxy-faces must be at least 50", id="proxy-faces-too-small"),
     pytest.param(_good("--max-memory", "lots"), "cannot read memory size", id="bad-memory-size"),
     pytest.param(_good("--resolution", "full", "--max-memory", "100KiB", "--max-faces", "100000"),
                  "320 faces need about", id="full-resolution-over-budget"),
@@ -521,7 +522,7 @@ def test_existing_outputs_survive_a_failure_and_are_replaced_whole(tmp_path, mon
     def interrupted(*args, **kwargs):
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(io, "write_seg", interrupted)  # Ctrl-C after the PLY was written
+    monkeypatch.setattr("multinmf.formats.seg.write_seg", interrupted)  # Ctrl-C after the PLY was written
     argv = ["segment", str(path), "-k", "3", "-o", str(ply), "--seg", str(seg), "--quiet"]
     assert main(argv) == 130
     assert ply.read_text() == "old ply\n" and seg.read_text() == "old seg\n"
@@ -565,7 +566,7 @@ def test_random_primitives_segment_into_connected_regions_deterministically(data
     k = data.draw(st.integers(1, min(6, len(F))), label="k")
     seed = data.draw(st.integers(0, 2**31 - 1), label="seed")
     proxy_faces = data.draw(st.sampled_from([60, 300, 3000]), label="proxy_faces")
-    first = segment(V, F, k, seed=seed, proxy_faces=proxy_faces)
+    first = segment(V, F, k, random_state=seed, proxy_faces=proxy_faces)
     labels = first.labels
     assert labels.shape == (len(F),) and labels.dtype.kind == "i"
     assert labels.min() == 0 and labels.max() == first.n_regions - 1
@@ -573,7 +574,7 @@ def test_random_primitives_segment_into_connected_regions_deterministically(data
     graph = dual_graph(as_mesh(V, F))
     pieces = split_disconnected(labels, graph)
     assert len(np.unique(pieces)) == first.n_regions, "a region is not connected"
-    again = segment(V, F, k, seed=seed, proxy_faces=proxy_faces)
+    again = segment(V, F, k, random_state=seed, proxy_faces=proxy_faces)
     assert np.array_equal(again.labels, labels), "same seed, different labels"
 
 
@@ -589,13 +590,13 @@ def table():
 @pytest.fixture(scope="module")
 def table_labels(table):
     V, F = table
-    return segment(V, F, 4, seed=3).labels
+    return segment(V, F, 4, random_state=3).labels
 
 
 def test_permuting_faces_permutes_the_labels(table, table_labels):
     V, F = table
     order = np.random.default_rng(7).permutation(len(F))
-    permuted = segment(V, F[order], 4, seed=3).labels
+    permuted = segment(V, F[order], 4, random_state=3).labels
     back = np.empty_like(permuted)
     back[order] = permuted
     assert compare(V, F, back, table_labels)["ri"] == 0
@@ -604,16 +605,16 @@ def test_permuting_faces_permutes_the_labels(table, table_labels):
 def test_one_thread_and_two_threads_give_the_same_labels(table, table_labels):
     V, F = table
     with threadpool_limits(limits=1):
-        one = segment(V, F, 4, seed=3).labels
+        one = segment(V, F, 4, random_state=3).labels
     with threadpool_limits(limits=2):
-        two = segment(V, F, 4, seed=3).labels
+        two = segment(V, F, 4, random_state=3).labels
     assert np.array_equal(one, two) and np.array_equal(one, table_labels)
 
 
 def test_cli_runs_are_reproducible_and_the_json_records_how(tmp_path, table):
     V, F = table
     mesh = tmp_path / "table.off"
-    io.write_off(mesh, V, F)
+    off.write_off(mesh, V, F)
     summaries, labels = [], []
     for threads in ("1", "2"):
         out = tmp_path / threads
@@ -625,19 +626,19 @@ def test_cli_runs_are_reproducible_and_the_json_records_how(tmp_path, table):
     assert labels[0] == labels[1]
     for summary in summaries:
         assert summary["version"] == __version__
-        assert summary["params"]["seed"] == 5 and summary["params"]["k"] == 4
+        assert summary["params"]["random_state"] == 5 and summary["params"]["k"] == 4
         assert {"method", "resolution", "solver", "proxy_faces", "sparsity", "max_memory"} <= set(summary["params"])
         assert summary["input"] == str(mesh) and len(summary["input_sha256"]) == 64
         assert summary["max_faces"] == (4 << 30) // BYTES_PER_FACE
 
 
 def test_an_internal_error_is_one_line_with_exit_code_1(tmp_path, capsys, monkeypatch):
-    import multinmf.segment
+    import multinmf.api
 
     def broken(*args, **kwargs):
         raise RuntimeError("simulated bug")
 
-    monkeypatch.setattr(multinmf.segment, "segment_many", broken)
+    monkeypatch.setattr(multinmf.api, "segment_many", broken)
     path = write_off(tmp_path / "s.off", SPHERE_V, SPHERE_F)
     argv = ["segment", str(path), "-k", "3", "-o", str(tmp_path / "o.ply"), "--quiet"]
     monkeypatch.delenv("MULTINMF_DEBUG", raising=False)

@@ -6,12 +6,11 @@ import numpy as np
 import pytest
 import trimesh
 
-from multinmf import datasets
+from sklearn.base import clone
+
+from multinmf import NMFSegmenter, SegmentationSolver, datasets, segment, segment_many
 from multinmf.errors import MemoryBudgetError, ParameterError
 from multinmf.metrics import compare
-from multinmf.affinity import prepare_affinity
-from multinmf.mesh import as_mesh
-from multinmf.segment import NMFSegmenter, segment, segment_many, segment_problem
 
 SHAPES = ("starfish", "table", "hand")
 
@@ -26,21 +25,21 @@ def rand_error(shape, labels) -> float:
 
 
 @pytest.fixture(scope="module")
-def problem(shape):
-    return prepare_affinity(as_mesh(shape.vertices, shape.faces))
+def solver(shape):
+    return SegmentationSolver(shape.vertices, shape.faces, resolution="full", affinity="gaussian")
 
 
 @pytest.mark.parametrize("init", ["nndsvd", "random"])
-def test_full_resolution_recovers_the_parts_for_five_seeds(shape, problem, init):
-    errors = [rand_error(shape, segment_problem(problem, shape.n_parts, seed=seed, init=init).labels)
+def test_full_resolution_recovers_the_parts_for_five_seeds(shape, solver, init):
+    errors = [rand_error(shape, solver.segment(shape.n_parts, random_state=seed, init=init).labels)
               for seed in range(5)]
     assert max(errors) <= 0.05, errors
 
 
-def test_restarts_keep_the_lowest_objective(shape, problem):
-    single = [segment_problem(problem, shape.n_parts, init=init, seed=seed).objective[-1]
+def test_restarts_keep_the_lowest_objective(shape, solver):
+    single = [solver.segment(shape.n_parts, init=init, random_state=seed).objective[-1]
               for init, seed in (("nndsvd", 0), ("random", 1), ("random", 2))]
-    best = segment_problem(problem, shape.n_parts, n_init=3)
+    best = solver.segment(shape.n_parts, n_init=3)
     assert best.objective[-1] == min(single)
     assert best.params["n_init"] == 3
 
@@ -51,9 +50,8 @@ def test_default_pipeline_recovers_the_parts(shape):
     assert result.n_regions == shape.n_parts
 
 
-def test_solvers_reach_the_same_objective_and_labels(shape, problem):
-    hals, anls = (segment_problem(problem, shape.n_parts, solver=s, tol=1e-5, max_iter=400)
-                  for s in ("hals", "anls"))
+def test_solvers_reach_the_same_objective_and_labels(shape, solver):
+    hals, anls = (solver.segment(shape.n_parts, solver=s, tol=1e-5, max_iter=400) for s in ("hals", "anls"))
     assert abs(hals.objective[-1] - anls.objective[-1]) <= 0.01 * anls.objective[-1]
     agreement = 1 - compare(shape.vertices, shape.faces, hals.labels, anls.labels)["ri"]
     assert agreement >= 0.95
@@ -94,16 +92,50 @@ def test_several_components_all_get_labels():
 
 def test_estimator_matches_function_and_accepts_trimesh():
     shape = datasets.make("table", 1500)
-    estimator = NMFSegmenter(n_segments=5, seed=3).fit(trimesh.Trimesh(shape.vertices, shape.faces, process=False))
-    direct = segment(shape.vertices, shape.faces, 5, seed=3)
+    estimator = NMFSegmenter(n_segments=5, random_state=3).fit(
+        trimesh.Trimesh(shape.vertices, shape.faces, process=False))
+    direct = segment(shape.vertices, shape.faces, 5, random_state=3)
     np.testing.assert_array_equal(estimator.labels_, direct.labels)
     assert estimator.memberships_.shape == (5, 1500)
     np.testing.assert_allclose(estimator.memberships_.sum(axis=0), 1, atol=1e-5)
     assert estimator.memberships_.min() > 0
     assert estimator.n_iter_ == len(estimator.objective_) - 1
     assert {"nmf", "labels"} <= set(estimator.timings_)
-    assert estimator.get_params()["seed"] == 3
-    assert estimator.set_params(seed=4).seed == 4
+    assert estimator.get_params()["random_state"] == 3
+    assert estimator.set_params(random_state=4).random_state == 4
+
+
+def test_estimator_follows_the_scikit_learn_conventions():
+    estimator = NMFSegmenter(6, random_state=2, affinity="local")
+    assert repr(estimator) == "NMFSegmenter(affinity='local', n_segments=6, random_state=2)"
+    copy = clone(estimator)
+    assert copy is not estimator and copy.get_params() == estimator.get_params()
+    with pytest.raises(TypeError, match="seed"):
+        NMFSegmenter(seed=1)
+
+
+def test_signatures_list_every_parameter_explicitly():
+    import inspect
+
+    names = set(NMFSegmenter().get_params()) - {"n_segments"}
+    for function in (segment, segment_many, SegmentationSolver):
+        parameters = inspect.signature(function).parameters
+        assert names <= set(parameters), function
+        assert all(p.kind is not p.VAR_KEYWORD for p in parameters.values()), function
+        assert all(f"{name} :" in function.__doc__ for name in names), function
+
+
+def test_solver_reuses_its_precompute_across_k():
+    shape = datasets.make("table", 1500)
+    solver = SegmentationSolver(shape.vertices, shape.faces)
+    problems = solver.problems
+    for k in (3, 5):
+        np.testing.assert_array_equal(solver.segment(k).labels, segment(shape.vertices, shape.faces, k).labels)
+    assert solver.problems is problems
+    other_seed = solver.segment(5, random_state=1, smoothing=0.5)
+    assert other_seed.params["random_state"] == 1 and other_seed.params["smoothing"] == 0.5
+    with pytest.raises(ParameterError, match="proxy_faces shape the solver's precompute"):
+        solver.segment(5, proxy_faces=1000)
 
 
 def test_k_list_reuses_the_distances_and_matches_single_runs():
@@ -136,7 +168,8 @@ def test_memory_budget_refuses_full_resolution_with_a_clear_message():
     (dict(angular="sine"), "angular must be one of"),
     (dict(delta=-1.0), "delta must be a non-negative"),
     (dict(sparsity=float("nan")), "sparsity must be a non-negative"),
-    (dict(proxy_faces=10), "proxy_faces must be an integer >= 50"),
+    (dict(proxy_faces=10), "proxy_faces must be at least 50"),
+    (dict(random_state=2**32), "random_state must be at most"),
     (dict(colour="red"), "unknown parameter"),
 ])
 def test_bad_parameters_are_refused(params, message):
@@ -144,3 +177,14 @@ def test_bad_parameters_are_refused(params, message):
     params = {"n_segments": 3, **params}
     with pytest.raises(ParameterError, match=message):
         segment(shape.vertices, shape.faces, **params)
+
+
+def test_docstring_examples_run():
+    import doctest
+
+    import multinmf
+    import multinmf.api
+
+    for module in (multinmf, multinmf.api):
+        result = doctest.testmod(module)
+        assert result.attempted > 0 and result.failed == 0, module

@@ -8,7 +8,7 @@ from scipy.sparse.linalg import ArpackNoConvergence
 from threadpoolctl import threadpool_limits
 
 from multinmf import datasets, spectral
-from multinmf.mesh import as_mesh
+from multinmf.formats import as_mesh
 from multinmf.metrics import compare
 from multinmf.affinity import prepare_affinity
 from multinmf.spectral import eigengap_k, spectral_segmentation

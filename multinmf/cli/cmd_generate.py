@@ -1,0 +1,33 @@
+"""``multinmf generate``: write a synthetic mesh with its ground-truth parts."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+from typing import Any
+
+from ..datasets import SHAPES
+from .options import positive_int
+
+
+def add_parser(commands: Any) -> argparse.ArgumentParser:
+    gen = commands.add_parser("generate", help="write a synthetic mesh with its ground-truth parts")
+    gen.add_argument("shape", choices=list(SHAPES))
+    gen.add_argument("--faces", type=positive_int, default=3000, help="face count (default 3000)")
+    gen.add_argument("-o", "--output", type=Path, required=True, help="mesh to write (.off)")
+    gen.add_argument("--seg", type=Path, help="write the true part of every face (.seg)")
+    return gen
+
+
+def run(args: argparse.Namespace) -> int:
+    from ..datasets import make
+    from ..formats.off import write_off
+    from ..formats.seg import write_seg
+
+    shape = make(args.shape, n_faces=args.faces)
+    write_off(args.output, shape.vertices, shape.faces)
+    if args.seg is not None:
+        write_seg(args.seg, shape.labels)
+    print(f"{args.output}: {args.shape} with {len(shape.faces)} faces, {shape.n_parts} parts", file=sys.stderr)
+    return 0

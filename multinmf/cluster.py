@@ -1,0 +1,75 @@
+"""Dask engines: the loopback-only local cluster, connecting to a scheduler, and a ``map`` that
+runs the refinement's independent problems on a cluster (used by ``segment --scheduler``).
+
+Everything here imports ``distributed`` lazily, so the rest of multinmf works without it.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Callable
+
+from .errors import MultinmfError
+
+
+def start_local_cluster(n_workers: int):
+    """The embedded default: ``n_workers`` processes, one thread each, listening on 127.0.0.1."""
+    from distributed import LocalCluster
+
+    return LocalCluster(n_workers=n_workers, threads_per_worker=1, processes=True, host="127.0.0.1",
+                        dashboard_address="127.0.0.1:0")
+
+
+def dashboard_message(cluster) -> str:
+    """Where the dashboard of a local cluster is, or why there is none (bokeh missing)."""
+    try:
+        import distributed.dashboard.core  # noqa: F401  (imports bokeh, checks its version)
+    except ImportError as err:
+        return f"dashboard: not available ({err}; install bokeh to get it)"
+    return f"dashboard: {cluster.dashboard_link}"
+
+
+def connect_scheduler(address: str, security, log: Callable[[str], None]):
+    """A ``distributed.Client`` of the scheduler at ``address``; one-line error if unreachable."""
+    try:
+        from distributed import Client
+    except ImportError:
+        raise MultinmfError("--scheduler needs Dask: pip install 'dask[distributed]'") from None
+    try:
+        client = Client(address, security=security) if security else Client(address)
+    except (OSError, TimeoutError, ValueError) as err:
+        raise MultinmfError(f"{address}: cannot connect to the Dask scheduler ({err})") from None
+    workers = client.nthreads()  # worker address -> threads
+    log(f"Dask scheduler {address}: {len(workers)} worker(s), {sum(workers.values())} thread(s)"
+        + ("" if workers else "; waiting for workers"))
+    return client
+
+
+class ClusterMap:
+    """``map(function, problems)`` on a Dask cluster, for the refinement's patch problems.
+
+    The problems are sent in about ``chunks_per_thread`` chunks per worker thread (one patch is
+    often a few milliseconds of work, less than a task's overhead) and the results come back in
+    order, so the labels are those of the built-in ``map``.
+    """
+
+    def __init__(self, client, chunks_per_thread: int = 4) -> None:
+        self.client, self.chunks_per_thread = client, chunks_per_thread
+
+    def __call__(self, function: Callable, problems) -> Any:
+        problems = list(problems)
+        if not problems:
+            return
+        threads = max(1, sum(self.client.nthreads().values()))
+        n_chunks = min(len(problems), self.chunks_per_thread * threads)
+        bounds = [len(problems) * i // n_chunks for i in range(n_chunks + 1)]
+        futures = [self.client.submit(_solve_chunk, function, problems[a:b], pure=False)
+                   for a, b in zip(bounds[:-1], bounds[1:])]
+        for future in futures:
+            yield from future.result()
+
+
+def _solve_chunk(function: Callable, problems: list) -> list:
+    from threadpoolctl import threadpool_limits
+
+    with threadpool_limits(limits=1):  # one thread per worker, as for batch tasks
+        return [function(problem) for problem in problems]

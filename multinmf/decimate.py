@@ -1,0 +1,162 @@
+"""Decimation: simplify a triangle mesh to about a target face count with fast-simplification.
+
+Short edges are welded and very large inputs clustered on a grid first, so that quadric
+decimation neither stalls nor leaves uneven faces; see :func:`decimate`.
+"""
+
+from __future__ import annotations
+
+import fast_simplification
+import numpy as np
+
+
+def decimate(vertices: np.ndarray, faces: np.ndarray, target: int) -> tuple[np.ndarray, np.ndarray]:
+    """Compact ``faces`` and decimate them to about ``target`` faces with fast-simplification.
+
+    Quadric decimation stalls far above the target on meshes with near-coincident vertices: a
+    collapse onto a point where a neighbour already sits makes a zero-normal triangle, which its
+    flip test rejects (quadric decimation of a subdivided, piecewise planar mesh, for instance,
+    stacks vertices on the intersections of the original planes). Its error thresholds are
+    absolute, so it also stalls on large coordinates. So, before decimating, edges shorter than
+    ``_WELD_FRACTION`` of the mean edge length are collapsed (degenerate and duplicate triangles
+    dropped), an input more than ``_CLUSTER_RATIO`` times the target is reduced to about
+    ``_CLUSTER_FACES`` times the target by vertex clustering on a grid (:func:`_cluster_vertices`),
+    and large coordinates are scaled down to a box ``_MAX_EXTENT`` wide; decimation then runs in up to
+    ``_QEM_PASSES`` passes (each re-initialises the normals its flip test compares against),
+    welding again between passes, until the face count is within ``_TOLERANCE`` of the target.
+
+    Parameters
+    ----------
+    vertices : (n, 3) float array
+    faces : (f, 3) int array
+        Triangles indexing ``vertices`` (welded, so that the surface is connected); degenerate
+        triangles are dropped.
+    target : int
+        Face count sought; a smaller input is only compacted.
+
+    Returns
+    -------
+    V : (n', 3) float64 array
+    F : (f', 3) int64 array
+        At most about ``_TOLERANCE * target`` faces, unless the surface cannot be simplified
+        further without turning triangles over.
+    """
+    faces = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
+    faces = faces[(faces[:, 0] != faces[:, 1]) & (faces[:, 1] != faces[:, 2]) & (faces[:, 2] != faces[:, 0])]
+    V, F = _compact(np.asarray(vertices, dtype=np.float64), faces)
+    if len(F) <= target:
+        return V, F
+    V, F = _weld_short_edges(V, F)
+    if len(F) > _CLUSTER_RATIO * target:
+        V, F = _cluster_vertices(V, F, _CLUSTER_FACES * target)
+    size = float(np.ptp(V, axis=0).max()) if len(V) else 0.0
+    origin, scale = (V.min(axis=0), size / _MAX_EXTENT) if size > _MAX_EXTENT else (np.zeros(3), 1.0)
+    if scale != 1.0:
+        V = (V - origin) / scale
+    for _ in range(_QEM_PASSES):
+        if len(F) <= _TOLERANCE * target:
+            break
+        V_small, F_small = fast_simplification.simplify(V, F.astype(np.int32), target_count=target)
+        if len(F_small) == 0 or len(F_small) >= len(F):
+            break
+        V, F = _weld_short_edges(np.asarray(V_small, dtype=np.float64), np.asarray(F_small, dtype=np.int64))
+    return (V * scale + origin if scale != 1.0 else V), F
+
+
+#: decimate: edges shorter than this fraction of the mean edge length are collapsed first.
+_WELD_FRACTION = 1e-2
+#: decimate: inputs over this many times the target are clustered on a grid first (quadric
+#: decimation alone leaves long thin triangles on flat parts and crowds faces on curved ones;
+#: the proxy's faces are the NMF's samples, so uneven faces bias the segmentation) ...
+_CLUSTER_RATIO = 8
+#: ... down to about this many times the target.
+_CLUSTER_FACES = 4
+#: decimate: meshes wider than this are scaled down to it (fast-simplification's error thresholds
+#: are absolute: 1e-9 (iteration + 3)^7, so very large coordinates stop its collapses early).
+_MAX_EXTENT = 10.0
+#: decimate: at most this many quadric decimation passes ...
+_QEM_PASSES = 4
+#: ... stopping once the face count is within this factor of the target.
+_TOLERANCE = 1.1
+
+
+def _compact(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Keep only the vertices that ``faces`` use, renumbered in their original order."""
+    if len(faces) == 0:
+        return vertices[:0], faces.reshape(0, 3)
+    if 8 * faces.size < len(vertices):
+        used, compact = np.unique(faces, return_inverse=True)
+        return vertices[used], compact.reshape(-1, 3)
+    used = np.zeros(len(vertices), dtype=bool)
+    used[faces.ravel()] = True
+    new_id = np.cumsum(used) - 1
+    return vertices[used], new_id[faces]
+
+
+def _weld_short_edges(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Collapse edges shorter than ``_WELD_FRACTION`` of the mean edge length into their means."""
+    if len(faces) == 0:
+        return vertices, faces
+    a, b = faces.ravel(), faces[:, [1, 2, 0]].ravel()
+    d = vertices[a] - vertices[b]
+    length = np.sqrt(np.einsum("ij,ij->i", d, d))
+    short = length < _WELD_FRACTION * length.mean()
+    if not short.any():
+        return vertices, faces
+    return _merge_connected(vertices, faces, a[short], b[short])
+
+
+def _cluster_vertices(vertices: np.ndarray, faces: np.ndarray, n_faces: int) -> tuple[np.ndarray, np.ndarray]:
+    """Vertex clustering on a grid sized for about ``n_faces`` faces.
+
+    A cell's vertices merge when they are connected by edges inside the cell, so two sheets that
+    pass through one cell (the sides of a thin part) stay apart. About three faces per cell of
+    area ``h^2`` come out (a surface crosses more cells than its area suggests, and each cluster
+    vertex has about two faces).
+    """
+    stride = max(1, len(faces) // 100_000)  # the area of a regular sample is plenty for a cell size
+    sample = faces[::stride]
+    a, b, c = (vertices[sample[:, i]] for i in range(3))
+    cross = np.cross(b - a, c - a)
+    area = 0.5 * np.sqrt(np.einsum("ij,ij->i", cross, cross)).sum() * (len(faces) / len(sample))
+    h = np.sqrt(3.0 * area / max(n_faces, 1))
+    if not h > 0:
+        return vertices, faces
+    cell = np.floor((vertices - vertices.min(axis=0)) / h).astype(np.int64)
+    dims = cell.max(axis=0) + 1
+    cell_id = (cell[:, 0] * dims[1] + cell[:, 1]) * dims[2] + cell[:, 2]
+    i, j = faces.ravel(), faces[:, [1, 2, 0]].ravel()
+    inside = cell_id[i] == cell_id[j]
+    return _merge_connected(vertices, faces, i[inside], j[inside])
+
+
+def _merge_connected(vertices: np.ndarray, faces: np.ndarray, a: np.ndarray,
+                     b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Merge the vertices joined by the edges ``(a, b)`` into their means.
+
+    Degenerate triangles are dropped; triangles left on the same three vertices are kept once,
+    except that a pair of opposite orientations (a flat fin) goes altogether.
+    """
+    import scipy.sparse as sp
+    from scipy.sparse.csgraph import connected_components
+
+    n = len(vertices)
+    graph = sp.csr_matrix((np.ones(len(a), dtype=np.int8), (a, b)), shape=(n, n))
+    n_groups, group = connected_components(graph, directed=False)
+    count = np.bincount(group, minlength=n_groups)
+    V = np.stack([np.bincount(group, vertices[:, k], n_groups) for k in range(3)], axis=1) / count[:, None]
+    F = group[faces]
+    F = F[(F[:, 0] != F[:, 1]) & (F[:, 1] != F[:, 2]) & (F[:, 2] != F[:, 0])]
+    order = np.argsort(F, axis=1)
+    key = np.take_along_axis(F, order, axis=1)
+    # +1 when the sorted corners are a rotation of the triangle's own order, -1 otherwise
+    parity = np.where((order[:, 1] - order[:, 0]) % 3 == 1, 1, -1)
+    sort = np.lexsort(key.T[::-1])
+    ordered = key[sort]
+    starts = np.ones(len(F), dtype=bool)
+    starts[1:] = np.any(ordered[1:] != ordered[:-1], axis=1)
+    same = np.cumsum(starts) - 1
+    net = np.bincount(same, weights=parity[sort])
+    candidate = np.flatnonzero(parity[sort] == np.sign(net)[same])  # majority orientation
+    first = candidate[np.unique(same[candidate], return_index=True)[1]]
+    return _compact(V, F[np.sort(sort[first])])

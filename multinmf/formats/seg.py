@@ -1,0 +1,34 @@
+"""Segmentation files (``.seg``): one integer label per face, the Princeton benchmark's format."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import MultinmfError
+from ..fileio import atomic_open
+
+
+def write_seg(path: str | os.PathLike, labels: np.ndarray) -> None:
+    """Write one integer label per line (the Princeton benchmark's ``.seg`` format)."""
+    with atomic_open(path) as handle:
+        handle.write("\n".join(map(str, np.asarray(labels, dtype=np.int64).tolist())) + "\n")
+
+
+def read_seg(path: str | os.PathLike) -> np.ndarray:
+    """Read a ``.seg`` file: (m,) int64 labels."""
+    try:
+        text = Path(path).read_text()
+    except OSError as err:
+        raise MultinmfError(f"{path}: cannot read segmentation ({err.strerror or err})") from None
+    try:
+        values = np.array(text.split(), dtype=np.float64)
+    except ValueError:
+        raise MultinmfError(f"{path}: not a segmentation file (one integer label per line)") from None
+    bad = ~np.isfinite(values) | (values != np.round(values)) | (np.abs(values) > 2**53)
+    if bad.any():
+        raise MultinmfError(f"{path}: label {int(np.argmax(bad))} is not an integer "
+                            f"({text.split()[int(np.argmax(bad))]!r})")
+    return values.astype(np.int64)

@@ -1,0 +1,163 @@
+"""Writing a segmentation's results: the set of output files, the JSON summary, soft memberships
+and one mesh per segment.
+
+Every writer is atomic (:func:`multinmf.fileio.atomic_open`). Labels and labelled meshes are
+written by :mod:`multinmf.formats` (``.seg``, PLY); :func:`write_outputs` writes a whole
+:class:`OutputSet`, for ``segment`` and ``batch`` alike.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .colors import label_colors
+from .fileio import atomic_open
+from .formats import seg
+from .formats.ply import write_labelled_ply, write_ply
+from .mesh import Mesh
+
+
+def write_segment_meshes(directory: str | os.PathLike, mesh: Mesh, labels: np.ndarray, stem: str) -> list[Path]:
+    """One PLY per segment, ``DIR/<stem>_segNN.ply``, each with only its own vertices."""
+    directory = Path(directory)
+    directory.mkdir(parents=True, exist_ok=True)
+    triangle_labels = np.asarray(labels, dtype=np.int64)[mesh.face_origin]
+    colors = label_colors(int(triangle_labels.max()) + 1)
+    width = max(2, len(str(int(triangle_labels.max()))))
+    written = []
+    for label in np.unique(triangle_labels):
+        faces = mesh.faces[triangle_labels == label]
+        used, local = np.unique(faces, return_inverse=True)
+        path = directory / f"{stem}_seg{label:0{width}d}.ply"
+        write_ply(path, mesh.vertices[used], local.reshape(-1, 3),
+                  np.broadcast_to(colors[label], (len(faces), 3)), np.full(len(faces), label))
+        written.append(path)
+    return written
+
+
+def write_json(path: str | os.PathLike, data: dict[str, Any]) -> None:
+    """Write ``data`` as indented JSON; ``-`` writes to stdout."""
+    text = json.dumps(_finite(data), indent=2, default=_json_default, allow_nan=False) + "\n"
+    if str(path) == "-":
+        sys.stdout.write(text)
+        return
+    with atomic_open(path) as handle:
+        handle.write(text)
+
+
+def _finite(value: Any) -> Any:
+    """``value`` with NaN and infinite floats replaced by None (strict JSON has neither)."""
+    if isinstance(value, (float, np.floating)):
+        return float(value) if np.isfinite(value) else None
+    if isinstance(value, dict):
+        return {key: _finite(item) for key, item in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_finite(item) for item in value]
+    if isinstance(value, np.ndarray) and value.dtype.kind == "f":
+        return _finite(value.tolist())
+    return value
+
+
+def _json_default(value: Any) -> Any:
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, Path):
+        return str(value)
+    raise TypeError(f"cannot serialise {type(value).__name__}")
+
+
+def write_memberships(path: str | os.PathLike, memberships: np.ndarray) -> None:
+    """Save the (k, m) soft memberships as a float32 ``.npy`` file."""
+    with atomic_open(path, "wb") as handle:
+        np.save(handle, np.asarray(memberships, dtype=np.float32), allow_pickle=False)
+
+
+@dataclass(frozen=True)
+class OutputSet:
+    """The files one segmentation is written to; None for a file not asked for.
+
+    Attributes
+    ----------
+    ply : Path
+        The labelled, coloured mesh.
+    seg : Path, optional
+        One label per input face.
+    json : Path or "-", optional
+        The summary (``"-"``: standard output).
+    memberships : Path, optional
+        The (k, faces) float32 soft memberships (``.npy``).
+    split_dir : Path, optional
+        A directory for one mesh per region.
+    """
+
+    ply: Path
+    seg: Path | None = None
+    json: Path | str | None = None
+    memberships: Path | None = None
+    split_dir: Path | None = None
+
+    def for_k(self, k: int) -> "OutputSet":
+        """The set for one k of several: ``OUT_k4.ply``, ``OUT_k4.seg``, ..., ``SPLIT_DIR/k4``."""
+        def with_k(path: Path | str | None) -> Path | str | None:
+            if path is None or path == "-":
+                return path
+            path = Path(path)
+            return path.with_name(f"{path.stem}_k{k}{path.suffix}")
+
+        return OutputSet(with_k(self.ply), with_k(self.seg), with_k(self.json), with_k(self.memberships),
+                         None if self.split_dir is None else Path(self.split_dir) / f"k{k}")
+
+    def files(self) -> list[Path]:
+        """Every output file (not standard output, not the split directory)."""
+        return [Path(p) for p in (self.ply, self.seg, self.json, self.memberships) if p not in (None, "-")]
+
+    def describe(self) -> dict[str, str]:
+        """The outputs by kind, for JSON summaries."""
+        return {kind: str(path) for kind, path in dataclasses.asdict(self).items() if path is not None}
+
+
+def write_outputs(outputs: OutputSet, mesh: Mesh, result: Any, extra: dict[str, Any],
+                  load_seconds: float) -> dict[str, Any]:
+    """Write one segmentation's files, the JSON summary last, and return that summary.
+
+    Parameters
+    ----------
+    outputs : OutputSet
+    mesh : Mesh
+        The segmented mesh.
+    result : Segmentation
+    extra : dict
+        Entries added to :meth:`Segmentation.summary` (e.g. the input's path).
+    load_seconds : float
+        Seconds spent loading the mesh, reported first among the timings.
+
+    Returns
+    -------
+    dict
+        The summary (also written to ``outputs.json`` when given).
+    """
+    start = time.perf_counter()
+    write_labelled_ply(outputs.ply, mesh, result.labels)
+    if outputs.seg is not None:
+        seg.write_seg(outputs.seg, result.labels)
+    if outputs.memberships is not None:
+        write_memberships(outputs.memberships, result.memberships)
+    if outputs.split_dir is not None:
+        write_segment_meshes(outputs.split_dir, mesh, result.labels, Path(outputs.ply).stem)
+    summary = {**result.summary(), **extra, "outputs": outputs.describe()}
+    summary["timings"] = {"load": round(load_seconds, 4), **summary["timings"],
+                          "write": round(time.perf_counter() - start, 4)}
+    if outputs.json is not None:
+        write_json(outputs.json, summary)
+    return summary

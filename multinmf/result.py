@@ -1,0 +1,104 @@
+"""The result of segmenting one mesh with one k, per face of the input."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from . import __version__
+from .factorize import Factorization
+from .mesh import Mesh
+from .params import Params
+
+
+@dataclass(frozen=True, eq=False)
+class Segmentation:
+    """Result of segmenting one mesh with one ``k``.
+
+    Attributes
+    ----------
+    labels : (n_source_faces,) int64 array
+        Region of every face of the input (file faces, in file order), 0 = largest region.
+    memberships : (k, n_source_faces) float32 array
+        Soft memberships (normalised columns of H); each column sums to 1.
+    basis : (n, k) float32 array or None
+        The NMF basis W of the factorised matrix (the proxy's, at ``multires``).
+    objective : (n_iter + 1,) float64 array
+        NMF objective after initialisation and after every iteration.
+    n_iter : int
+    n_segments : int
+        The requested k.
+    n_regions : int
+        Number of connected regions after post-processing.
+    timings : dict of str to float
+        Seconds per stage.
+    params : dict
+        Parameters that produced this result (with the seed), for the JSON summary.
+    info : dict
+        Facts about the run, e.g. the proxy size and the refinement band at ``multires``.
+    """
+
+    labels: np.ndarray
+    memberships: np.ndarray
+    basis: np.ndarray | None
+    objective: np.ndarray
+    n_iter: int
+    n_segments: int
+    n_regions: int
+    timings: dict[str, float]
+    params: dict[str, Any] = field(default_factory=dict)
+    info: dict[str, Any] = field(default_factory=dict)
+
+    def region_sizes(self) -> list[int]:
+        """Number of faces in each region, by region id."""
+        return np.bincount(self.labels, minlength=self.n_regions).tolist()
+
+    def summary(self) -> dict[str, Any]:
+        """JSON-serialisable description (what ``--json`` writes)."""
+        return {
+            "version": __version__,
+            "k": self.n_segments,
+            "n_faces": int(len(self.labels)),
+            "n_regions": self.n_regions,
+            "region_sizes": self.region_sizes(),
+            "objective": float(self.objective[-1]) if len(self.objective) else None,
+            "n_iter": self.n_iter,
+            "timings": {k: round(v, 4) for k, v in self.timings.items()},
+            "params": self.params,
+            **self.info,
+        }
+
+
+def make_segmentation(mesh: Mesh, labels: np.ndarray, factors: Factorization, k: int,
+                      timings: dict[str, float], params: Params,
+                      memberships: np.ndarray | None = None, info: dict | None = None) -> Segmentation:
+    """Assemble a :class:`Segmentation` with per-source-face labels and memberships.
+
+    Parameters
+    ----------
+    mesh : Mesh
+    labels : (m,) int array
+        Final region per triangle of ``mesh``.
+    factors : Factorization
+    k : int
+    timings : dict
+    params : Params
+    memberships : (k, m) float32 array, optional
+        Memberships per triangle (default ``factors.memberships``).
+    info : dict, optional
+    """
+    memberships = factors.memberships if memberships is None else memberships
+    return Segmentation(
+        labels=mesh.to_source(labels),
+        memberships=np.ascontiguousarray(mesh.to_source(memberships.T).T),
+        basis=factors.basis,
+        objective=np.asarray(factors.objective, dtype=np.float64),
+        n_iter=int(factors.n_iter),
+        n_segments=k,
+        n_regions=int(labels.max()) + 1,
+        timings=timings,
+        params={**params.to_json(), "k": k},
+        info=info or {},
+    )
