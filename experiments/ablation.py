@@ -1,6 +1,6 @@
 """Ablation of the quality levers: one change at a time against the default pipeline.
 
-Every variant is the default pipeline (``multinmf.segment.segment_many`` with default parameters,
+Every variant is the default pipeline (``multinmf.segment_many`` with default parameters,
 multires) with one parameter changed, scored with the benchmark protocol of ``multinmf evaluate``
 (``multinmf.evaluate.evaluate_model``: one run per distinct human segment count, every human
 segmentation compared with the run of its own count). The spectral baseline is run through the
@@ -16,9 +16,7 @@ Usage::
 from __future__ import annotations
 
 import argparse
-import os
 import sys
-from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -26,34 +24,29 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import common  # noqa: E402
 
-from multinmf.evaluate import discover, evaluate_model, human_table, mean_scores, segmenter  # noqa: E402
+from multinmf.evaluate import discover, evaluate_model, mean_scores, segmenter  # noqa: E402
+from multinmf.params import DEFAULTS  # noqa: E402
 
 #: name -> (what changes, parameters given to the pipeline)
 VARIANTS: dict[str, tuple[str, dict]] = {
-    "default": ("the default pipeline (adaptive affinity)", {}),
+    "default": (f"the default pipeline ({DEFAULTS['affinity']} affinity)", {}),
     "gaussian": ("one Gaussian width σ = ½ mean distance only (no adaptive choice)", {"affinity": "gaussian"}),
     "local": ("a Gaussian width per face only, σ_i = ½ mean distance from face i", {"affinity": "local"}),
     "reciprocal": ("reciprocal affinity 1/d (the paper's) instead of Gaussian", {"affinity": "reciprocal"}),
-    "delta=0.1": ("geodesic weight δ 0.03 → 0.1", {"delta": 0.1}),
+    "delta=0.1": (f"geodesic weight δ {DEFAULTS['delta']:g} → 0.1", {"delta": 0.1}),
     "cosine": ("the paper's angular term 1 − cos θ instead of the dihedral angle θ", {"angular": "cosine"}),
-    "eta=1": ("no concavity weighting: convex weight η 0.15 → 1", {"eta": 1.0}),
+    "eta=1": (f"no concavity weighting: convex weight η {DEFAULTS['eta']:g} → 1", {"eta": 1.0}),
     "area": ("area-weighted affinity a_i K_ij a_j", {"area_weighted": True}),
     "sparsity=0": ("no L1 sparsity on H (λ = 0)", {"sparsity": 0.0}),
     "init=kmeans": ("k-means++ seeded k-means initialisation", {"init": "kmeans"}),
-    "n_init=3": ("3 NMF runs (NNDSVD + 2 random), lowest objective kept", {"n_init": 3}),
+    "n_init=3": (f"3 NMF runs ({DEFAULTS['init'].upper()} + 2 random), lowest objective kept", {"n_init": 3}),
     "no-refine": ("plain projection, no graph cut", {"refine": False}),
     "patch-nmf": ("patch-local NMF before the graph cut", {"patch_nmf": True}),
-    "smoothing=3": ("graph-cut λ 1 → 3", {"smoothing": 3.0}),
-    "proxy=5000": ("proxy of 5000 faces (default 3000)", {"proxy_faces": 5000}),
-    "spectral": ("spectral clustering instead of NMF (same adaptive affinity, proxy and refinement)", {"method": "spectral"}),
+    "smoothing=3": (f"graph-cut λ {DEFAULTS['smoothing']:g} → 3", {"smoothing": 3.0}),
+    "proxy=5000": (f"proxy of 5000 faces (default {DEFAULTS['proxy_faces']})", {"proxy_faces": 5000}),
+    "spectral": (f"spectral clustering instead of NMF (same {DEFAULTS['affinity']} affinity, proxy and "
+                 "refinement)", {"method": "spectral"}),
 }
-
-
-def first_of_each_category(psb: Path) -> list[str]:
-    seen: dict[str, str] = {}
-    for model in discover(psb):
-        seen.setdefault(model.category, model.id)
-    return list(seen.values())
 
 
 def run_one(task: tuple[str, str, Path]) -> dict:
@@ -86,7 +79,8 @@ def report(rows: list[dict], names: list[str], models: list[str], human: dict, s
         "",
         common.provenance(snapshot),
         f"{len(models)} models (the first of each category: {', '.join(models)}); benchmark k protocol; "
-        f"seed 0; one change per row against the default pipeline (multires). Wall time of the run "
+        f"seed {DEFAULTS['random_state']}; one change per row against the default pipeline "
+        f"({DEFAULTS['resolution']}). Wall time of the run "
         f"{wall / 60:.1f} min. Seconds: mean `segment_many` wall time per model (all its k), BLAS "
         f"on one thread, {jobs} model(s) at a time on the 2-core machine.",
         "",
@@ -108,7 +102,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
 
     psb = common.require_psb()
-    models = args.models.split(",") if args.models else first_of_each_category(psb)
+    models = common.parse_ids(args.models) or [m.id for m in common.first_of_each_category(psb)]
     names = args.variants.split(",") if args.variants else list(VARIANTS)
     unknown = sorted(set(names) - set(VARIANTS))
     if unknown:
@@ -117,15 +111,12 @@ def main(argv: list[str] | None = None) -> int:
     clock = common.Stopwatch()
     tasks = [(name, model, psb) for name in names for model in models]
     rows = []
-    with ProcessPoolExecutor(max_workers=args.jobs) as pool:
-        for i, row in enumerate(pool.map(run_one, tasks), 1):
-            rows.append(row)
-            common.log(f"[{i}/{len(tasks)}] {row['variant']} model {row['id']}: RI {common.fmt(row['ri'])} "
-                       f"CD {common.fmt(row['cd'])} ({row['seconds']:.1f} s)")
-    human = human_table(discover(psb, models), Path(os.environ.get("MULTINMF_CACHE",
-                                                                   Path.home() / ".cache" / "multinmf")))
+    for i, row in enumerate(common.iter_parallel(run_one, tasks, args.jobs), 1):
+        rows.append(row)
+        common.log(f"[{i}/{len(tasks)}] {row['variant']} model {row['id']}: RI {common.fmt(row['ri'])} "
+                   f"CD {common.fmt(row['cd'])} ({row['seconds']:.1f} s)")
+    human = common.human_rows(common.load_models(models, psb))
     common.write_markdown(args.out, report(rows, names, models, human, snapshot, clock(), args.jobs))
-    common.log(f"wrote {args.out}")
     return 0
 
 

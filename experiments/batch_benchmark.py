@@ -1,7 +1,8 @@
 """Batch segmentation of the 57 PSB models with 1 and with 2 Dask workers: wall time and speed-up.
 
 Runs ``multinmf batch '$MULTINMF_DATA/psb/off/*.off' --out TMP -k 5 --workers N --quiet``
-in-process (through :func:`multinmf.batch.run_batch`) for each worker count, every time into a
+in-process (parsed and run by :mod:`multinmf.cli.cmd_batch`, which calls
+:func:`multinmf.batch.run_batch`) for each worker count, every time into a
 fresh temporary output directory (the shared data is only read), and compares the labels of every
 run with those of the first. Writes ``experiments/results/batch.md``.
 
@@ -28,6 +29,8 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import common  # noqa: E402
 
+from multinmf.params import DEFAULTS  # noqa: E402
+
 SNAPSHOT_ENV = "MULTINMF_BENCH_SNAPSHOT"
 
 
@@ -38,10 +41,10 @@ def package_dir() -> Path:
 
 
 def code_digest(directory: Path) -> str:
-    """sha256 (12 hex digits) of the package's Python sources."""
+    """sha256 (12 hex digits) of the package's Python sources (subpackages included)."""
     digest = hashlib.sha256()
-    for path in sorted(directory.glob("*.py")):
-        digest.update(path.name.encode() + b"\0" + path.read_bytes())
+    for name, path in common.package_files(directory):
+        digest.update(name.encode() + b"\0" + path.read_bytes())
     return digest.hexdigest()[:12]
 
 
@@ -70,16 +73,17 @@ def batch_args(pattern: str, out: Path, k: int, workers: int) -> list[str]:
 
 def run_once(pattern: str, k: int, workers: int) -> dict:
     """One batch into a temporary directory: timings, counts and the labels of every mesh."""
-    from multinmf.batch import MANIFEST, add_batch_parser, run_batch
-    from multinmf.io import read_seg
+    from multinmf.batch import MANIFEST
+    from multinmf.cli import cmd_batch
+    from multinmf.formats.seg import read_seg
 
     parser = argparse.ArgumentParser(prog="multinmf")
-    add_batch_parser(parser.add_subparsers(dest="command", required=True))
+    cmd_batch.add_parser(parser.add_subparsers(dest="command", required=True))
     with tempfile.TemporaryDirectory(prefix="multinmf-batch-") as tmp:
         out = Path(tmp) / "out"
         load_before, ticks_before = os.getloadavg()[0], cpu_ticks()
         start = time.perf_counter()
-        code = run_batch(parser.parse_args(batch_args(pattern, out, k, workers)))
+        code = cmd_batch.run(parser.parse_args(batch_args(pattern, out, k, workers)))
         wall = time.perf_counter() - start
         share = cpu_share(ticks_before, cpu_ticks())
         manifest = json.loads((out / MANIFEST).read_text())
@@ -171,7 +175,8 @@ def main(argv: list[str] | None = None) -> int:
         common.provenance(),
         f"Every run is `{command}` (in-process, through `multinmf.batch.run_batch`) into a fresh "
         f"temporary directory: {n_models} PSB models (3.3k–50k faces), k = {args.k}, default "
-        "parameters (multires, proxy 3000 faces, graph-cut refinement, seed 0), a `LocalCluster` "
+        f"parameters ({DEFAULTS['resolution']}, proxy {DEFAULTS['proxy_faces']} faces, graph-cut "
+        f"refinement, seed {DEFAULTS['random_state']}), a `LocalCluster` "
         "of N processes with one thread each (BLAS capped to one thread in every task), tasks "
         f"submitted largest file first. {args.repeats} run(s) per worker count, interleaved. "
         + (f"Code: a snapshot of `{snapshot}` (package sources sha256 prefix), so every run used "
@@ -213,7 +218,6 @@ def main(argv: list[str] | None = None) -> int:
     if failures:
         text += ["Failed meshes:", "", *[f"- {line}" for line in failures], ""]
     common.write_markdown(args.out, "\n".join(text))
-    common.log(f"wrote {args.out}")
     return 0
 
 

@@ -39,7 +39,9 @@ from pathlib import Path
 
 import numpy as np
 
-REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import common  # noqa: E402
+
 SIZES = (100_000, 250_000, 500_000, 1_000_000, 2_000_000)
 SLOPE_FROM = 250_000
 K = 6
@@ -53,14 +55,6 @@ RECIPE = "v1"
 #: Stages of the JSON summary, in pipeline order.
 STAGES = ("load", "graph", "proxy", "proxy_graph", "proxy_distances", "proxy_affinity", "nmf",
           "projection", "refine", "labels", "write")
-
-
-def data_dir() -> Path:
-    return Path(os.environ.get("MULTINMF_DATA", REPO.parent / "shared" / "data"))
-
-
-def cache_dir() -> Path:
-    return Path(os.environ.get("MULTINMF_CACHE", Path.home() / ".cache" / "multinmf"))
 
 
 def write_binary_ply(path: Path, vertices: np.ndarray, faces: np.ndarray) -> None:
@@ -90,7 +84,7 @@ def build_mesh(source: Path, n_faces: int, cache: Path) -> Path:
     import fast_simplification
     import trimesh
 
-    from multinmf.mesh import load_mesh
+    from multinmf.formats import load_mesh
 
     cache.mkdir(parents=True, exist_ok=True)
     path = mesh_file(source, n_faces, cache)
@@ -106,18 +100,13 @@ def build_mesh(source: Path, n_faces: int, cache: Path) -> Path:
     return path
 
 
-def cli_command() -> list[str]:
-    script = Path(sys.executable).with_name("multinmf")
-    return [str(script)] if script.exists() else [sys.executable, "-m", "multinmf"]
-
-
 def run_once(mesh_path: Path, workdir: Path) -> dict:
     """One end-to-end CLI run: wall seconds, the child's peak RSS and the JSON summary."""
     out = {name: workdir / f"out.{name}" for name in ("ply", "seg", "json")}
     for path in out.values():
         path.unlink(missing_ok=True)
-    command = cli_command() + ["segment", str(mesh_path), "-k", str(K), "-o", str(out["ply"]),
-                               "--seg", str(out["seg"]), "--json", str(out["json"]), "--quiet"]
+    command = common.cli_command() + ["segment", str(mesh_path), "-k", str(K), "-o", str(out["ply"]),
+                                      "--seg", str(out["seg"]), "--json", str(out["json"]), "--quiet"]
     start = time.perf_counter()
     child = subprocess.Popen(command, stdin=subprocess.DEVNULL, stderr=subprocess.PIPE)
     _, status, usage = os.wait4(child.pid, 0)
@@ -200,16 +189,16 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--sizes", default=",".join(map(str, SIZES)), help="face counts, comma separated")
     parser.add_argument("--repeats", type=int, default=3)
-    parser.add_argument("--output", type=Path, default=REPO / "experiments" / "results" / "scaling.md")
+    parser.add_argument("--output", type=Path, default=common.RESULTS / "scaling.md")
     args = parser.parse_args(argv)
     sizes = [int(s) for s in args.sizes.split(",")]
 
-    source = data_dir() / "meshes" / "horse.ply"
+    source = common.data_root() / "meshes" / "horse.ply"
     if not source.exists():
         print(f"bench_scaling: skipped: {source} not found (set MULTINMF_DATA to the folder holding "
               "meshes/horse.ply)", file=sys.stderr)
         return 0
-    cache = cache_dir()
+    cache = common.cache_dir()
     load_before = os.getloadavg()
     rows = []
     with tempfile.TemporaryDirectory(prefix="multinmf-bench-") as tmp:

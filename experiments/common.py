@@ -1,35 +1,58 @@
-"""Shared helpers of the Princeton Segmentation Benchmark (PSB) experiments.
+"""Shared helpers of the experiment scripts (the only helper module of ``experiments/``).
 
-The benchmark subset lives at ``$MULTINMF_DATA/psb`` (default ``<repo>/../shared/data/psb``)::
+The Princeton Segmentation Benchmark (PSB) subset lives at ``$MULTINMF_DATA/psb`` (default
+``<repo>/../shared/data/psb``)::
 
     models.tsv          id, category (, human_segmentations)
     off/N.off           the mesh of model N
     seg/N/N_j.seg       human segmentation j of model N (one integer label per file face)
 
-Everything here only reads the data; experiments write under ``experiments/results/``.
+A benchmark model is the package's :class:`multinmf.evaluate.Model` (found by
+:func:`multinmf.evaluate.discover`); everything here only reads the data, and experiments write
+under ``experiments/results/``. Sections: paths and models; human segmentations and scores; the
+shared proxy + affinity of the proxy experiments (:func:`prepare`, :func:`project`,
+:func:`score`); parallel runs; reports (provenance, tables, atomic writes, checkpoints);
+rendering (matplotlib, imported on first use).
 """
 
 from __future__ import annotations
 
-import csv
+import argparse
 import datetime as _dt
+import functools
+import importlib.util
 import os
 import re
 import shlex
 import sys
 import time
 from collections import Counter
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterable, Sequence
+from typing import Any, Callable, Iterable, Iterator, Sequence
 
 import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
 RESULTS = Path(__file__).resolve().parent / "results"
+if importlib.util.find_spec("multinmf") is None:  # run from a checkout without installing
+    sys.path.insert(0, str(REPO))
 
-#: Metrics averaged by :func:`score_against_humans` (keys of :func:`multinmf.metrics.compare`).
-METRICS = ("cd", "hd", "rm", "rf", "ri", "gce", "lce")
+from multinmf import SegmentationSolver  # noqa: E402
+from multinmf.errors import MultinmfError  # noqa: E402
+from multinmf.evaluate import HEADERS, METRICS, Model, discover, human_table, mean_scores  # noqa: E402,F401
+from multinmf.formats import load_mesh  # noqa: E402
+from multinmf.formats.seg import read_seg  # noqa: E402
+from multinmf.graph import DualGraph  # noqa: E402
+from multinmf.labels import finalize_labels  # noqa: E402
+from multinmf.mesh import Mesh  # noqa: E402
+from multinmf.metrics import compare, cut_discrepancy, rand_index_error  # noqa: E402
+from multinmf.multires import Proxy  # noqa: E402
+from multinmf.params import DEFAULTS  # noqa: E402
+
+# ---------------------------------------------------------------------------------------------
+# Paths and models
+# ---------------------------------------------------------------------------------------------
 
 
 def data_root() -> Path:
@@ -42,123 +65,256 @@ def psb_root() -> Path:
     return data_root() / "psb"
 
 
-def require_psb() -> Path:
-    """Return :func:`psb_root`, or exit with a clear message when the data is absent."""
-    root = psb_root()
+def cache_dir() -> Path:
+    """``$MULTINMF_CACHE`` (default ``~/.cache/multinmf``): human scores, built test meshes."""
+    return Path(os.environ.get("MULTINMF_CACHE", Path.home() / ".cache" / "multinmf"))
+
+
+def require_psb(psb: Path | None = None) -> Path:
+    """``psb`` (default :func:`psb_root`), or exit with a clear message when the data is absent."""
+    root = Path(psb) if psb is not None else psb_root()
     if not (root / "models.tsv").is_file() or not (root / "off").is_dir() or not (root / "seg").is_dir():
         sys.exit(f"skipped: PSB data not found at {root} (expected models.tsv, off/, seg/; "
-                 "set MULTINMF_DATA to the directory that contains psb/)")
+                 "set MULTINMF_DATA to the directory that contains psb/, or pass --psb)")
     return root
 
 
-@dataclass
-class Model:
-    """One benchmark model and its human segmentations (loaded lazily)."""
-
-    id: int
-    category: str
-    off: Path
-    seg_paths: list[Path]
-    _mesh: object = field(default=None, repr=False)
-    _humans: list | None = field(default=None, repr=False)
-
-    @property
-    def mesh(self):
-        if self._mesh is None:
-            from multinmf.mesh import load_mesh
-
-            self._mesh = load_mesh(self.off)
-        return self._mesh
-
-    @property
-    def n_faces(self) -> int:
-        return self.mesh.n_source_faces
-
-    @property
-    def humans(self) -> list[np.ndarray]:
-        """Human label arrays (file face order), those whose length matches the mesh."""
-        if self._humans is None:
-            from multinmf.io import read_seg
-
-            humans = []
-            for path in self.seg_paths:
-                labels = read_seg(path)
-                if len(labels) != self.n_faces:
-                    print(f"warning: {path} has {len(labels)} labels for {self.n_faces} faces; "
-                          "ignored", file=sys.stderr)
-                    continue
-                humans.append(labels)
-            self._humans = humans
-        return self._humans
-
-    def human_segment_counts(self) -> list[int]:
-        """Number of distinct labels of each human segmentation."""
-        return [int(len(np.unique(h))) for h in self.humans]
-
-    def common_k(self) -> int:
-        """Most common segment count among the human segmentations (ties -> the smaller)."""
-        counts = Counter(self.human_segment_counts())
-        if not counts:
-            raise ValueError(f"model {self.id} has no usable human segmentation")
-        best = max(counts.values())
-        return min(k for k, c in counts.items() if c == best)
-
-    def release(self) -> None:
-        """Drop the cached mesh and labels (keeps memory flat over a long run)."""
-        self._mesh = None
-        self._humans = None
-
-
-def _seg_index(path: Path) -> int:
-    match = re.search(r"_(\d+)$", path.stem)
-    return int(match.group(1)) if match else 0
-
-
-def list_models(ids: Iterable[int] | None = None) -> list[Model]:
-    """Models of ``models.tsv`` (in file order, or in the order of ``ids``) with their files."""
-    root = require_psb()
-    with open(root / "models.tsv", newline="") as handle:
-        rows = list(csv.DictReader(handle, delimiter="\t"))
-    by_id = {}
-    for row in rows:
-        mid = int(row["id"])
-        segs = sorted((root / "seg" / str(mid)).glob(f"{mid}_*.seg"), key=_seg_index)
-        by_id[mid] = Model(mid, row["category"], root / "off" / f"{mid}.off", segs)
-    if ids is None:
-        return list(by_id.values())
-    missing = [i for i in ids if i not in by_id]
-    if missing:
-        sys.exit(f"unknown model id(s): {', '.join(map(str, missing))}")
-    return [by_id[i] for i in ids]
-
-
-def parse_ids(text: str | None) -> list[int] | None:
-    """``"1,2,41"`` -> ``[1, 2, 41]``; None stays None."""
+def parse_ids(text: str | None) -> list[str] | None:
+    """``"1,2,41"`` -> ``["1", "2", "41"]`` (model ids as in ``models.tsv``); None stays None."""
     if not text:
         return None
-    return [int(part) for part in re.split(r"[,\s]+", text.strip()) if part]
+    return [part for part in re.split(r"[,\s]+", text.strip()) if part]
 
 
-def score_against_humans(model: Model, labels: np.ndarray) -> dict[str, float]:
+def load_models(ids: Iterable[str] | None = None, psb: Path | None = None) -> list[Model]:
+    """Models of ``models.tsv`` (in file order, or in the order of ``ids``); exits on unknown ids."""
+    root = require_psb(psb)
+    try:
+        return discover(root, None if ids is None else [str(i) for i in ids])
+    except MultinmfError as err:
+        sys.exit(str(err))
+
+
+def first_of_each_category(psb: Path | None = None) -> list[Model]:
+    """The first model of each category, in ``models.tsv`` order."""
+    chosen: dict[str, Model] = {}
+    for model in load_models(psb=psb):
+        chosen.setdefault(model.category, model)
+    return list(chosen.values())
+
+
+def select_models(psb: Path, models: str | None, first_n: int | None = None) -> list[Model]:
+    """``--models`` ids, or the first model of each category (optionally only the first n)."""
+    if models:
+        return load_models(parse_ids(models), psb)
+    chosen = first_of_each_category(psb)
+    return chosen[:first_n] if first_n else chosen
+
+
+def cli_command() -> list[str]:
+    """The ``multinmf`` command of this interpreter's environment."""
+    script = Path(sys.executable).with_name("multinmf")
+    return [str(script)] if script.exists() else [sys.executable, "-m", "multinmf"]
+
+
+# ---------------------------------------------------------------------------------------------
+# Human segmentations and scores
+# ---------------------------------------------------------------------------------------------
+
+
+def human_labels(model: Model, mesh: Mesh, strict: bool = True) -> list[np.ndarray]:
+    """The model's human label arrays, one label per file face (in file face order).
+
+    A file whose length does not match the mesh raises ``ValueError`` (``strict``), or is left
+    out with a warning.
+    """
+    humans = []
+    for path in model.seg_paths:
+        labels = read_seg(path)
+        if len(labels) != mesh.n_source_faces:
+            if strict:
+                raise ValueError(f"{path}: {len(labels)} labels for {mesh.n_source_faces} faces")
+            log(f"warning: {path} has {len(labels)} labels for {mesh.n_source_faces} faces; ignored")
+            continue
+        humans.append(labels)
+    return humans
+
+
+def segment_counts(humans: Sequence[np.ndarray]) -> list[int]:
+    """Number of distinct labels of each human segmentation."""
+    return [int(len(np.unique(h))) for h in humans]
+
+
+def mode_k(counts: Sequence[int]) -> int:
+    """The most frequent human segment count (the smaller one on ties)."""
+    tally = Counter(counts)
+    if not tally:
+        raise ValueError("no usable human segmentation")
+    return min(tally, key=lambda k: (-tally[k], k))
+
+
+def score_against_humans(mesh: Mesh, humans: Sequence[np.ndarray], labels: np.ndarray) -> dict[str, float]:
     """Mean of every metric of ``labels`` (evaluated, A) against each human segmentation (B).
 
-    ``cd`` is averaged over the humans for which it is defined; the result also holds
-    ``n_humans``.
+    Labels are per file face (:func:`human_labels`); ``cd`` is averaged over the humans for
+    which it is defined; the result also holds ``n_humans``.
     """
-    from multinmf.metrics import compare
-
-    mesh = model.mesh
     if mesh.n_source_faces != mesh.n_faces:
-        raise ValueError(f"model {model.id}: not a triangle mesh; labels are per file face")
+        raise ValueError(f"{mesh.name}: not a triangle mesh; labels are per file face")
     scores: dict[str, list[float]] = {name: [] for name in METRICS}
-    for human in model.humans:
+    for human in humans:
         result = compare(mesh.vertices, mesh.faces, labels, human)
         for name in METRICS:
             if result[name] is not None:
                 scores[name].append(float(result[name]))
     out = {name: float(np.mean(values)) if values else float("nan") for name, values in scores.items()}
-    out["n_humans"] = len(model.humans)
+    out["n_humans"] = len(humans)
     return out
+
+
+def rand_agreement(a: np.ndarray, b: np.ndarray) -> float:
+    """Rand index (agreement, 1 - the benchmark's RI error) of two labellings."""
+    return 1.0 - rand_index_error(a, b)
+
+
+def human_rows(models: list[Model], jobs: int = 1) -> dict[str, dict[str, float | None]]:
+    """Human leave-one-out scores per model, from the cache shared with ``multinmf evaluate``."""
+    cache = cache_dir()
+    log(f"human rows of {len(models)} models (cached in {cache})")
+    parts = run_parallel(_human_one, [(model, cache) for model in models], jobs)
+    return {model.id: part for model, part in zip(models, parts)}
+
+
+def _human_one(item: tuple[Model, Path]) -> dict[str, float | None]:
+    model, cache = item
+    try:
+        return human_table([model], cache)[model.id]
+    except Exception as err:  # the model's row says it failed; its human row is empty
+        log(f"human row of model {model.id}: FAILED ({err})")
+        return {m: None for m in METRICS}
+
+
+# ---------------------------------------------------------------------------------------------
+# The proxy experiments: one proxy and one Gaussian affinity per model, shared by every run
+# ---------------------------------------------------------------------------------------------
+
+
+@dataclass(eq=False)
+class Prepared:
+    """A model's full mesh, its proxy, the proxy's Gaussian affinity and its humans (per triangle).
+
+    ``solver`` is a full-resolution :class:`multinmf.SegmentationSolver` of the proxy mesh with
+    the Gaussian affinity: ``solver.segment(k, **overrides)`` factorises the shared affinity
+    ``problem`` and returns proxy labels (with the region post-processing on the proxy).
+    """
+
+    model: Model
+    mesh: Mesh
+    graph: DualGraph
+    proxy: Proxy
+    solver: SegmentationSolver
+    humans: list[np.ndarray]
+    counts: list[int]
+    seconds: float  #: CPU seconds of loading, proxy and affinity
+
+    @property
+    def problem(self):
+        """The proxy's :class:`multinmf.affinity.AffinityProblem`."""
+        return self.solver.problems[0]
+
+    @property
+    def ks(self) -> list[int]:
+        """The distinct human segment counts (the runs of the k protocol)."""
+        return sorted(set(self.counts))
+
+    @property
+    def mode_k(self) -> int:
+        """The most frequent human segment count (the smaller one on ties)."""
+        return mode_k(self.counts)
+
+
+def prepare(model: Model, proxy_faces: int = DEFAULTS["proxy_faces"]) -> Prepared:
+    """Load a model, build its proxy as the pipeline does and the proxy's Gaussian affinity."""
+    start = time.process_time()
+    mesh = load_mesh(model.mesh_path)
+    pipeline = SegmentationSolver(mesh, affinity="gaussian", proxy_faces=proxy_faces)  # graph + proxy
+    solver = SegmentationSolver(pipeline.proxy.mesh, resolution="full", affinity="gaussian")
+    solver.problems  # the proxy's distances and affinity, computed now (timed)
+    humans = [labels[mesh.face_origin] for labels in human_labels(model, mesh)]
+    if not humans:
+        raise ValueError(f"{model.mesh_path}: no human segmentations")
+    return Prepared(model, mesh, pipeline.graph, pipeline.proxy, solver, humans, segment_counts(humans),
+                    time.process_time() - start)
+
+
+def project(prep: Prepared, proxy_labels: np.ndarray, finalize: bool = True) -> np.ndarray:
+    """Proxy labels -> labels of every triangle of the full mesh (nearest proxy face).
+
+    With ``finalize`` the pipeline's region post-processing (split disconnected labels, merge
+    regions under the pipeline's ``min_region_fraction`` of the area) is applied at full
+    resolution.
+    """
+    labels = np.asarray(proxy_labels)[prep.proxy.nearest]
+    if finalize:
+        labels = finalize_labels(labels, prep.mesh, prep.graph, split=DEFAULTS["split_regions"],
+                                 min_region_fraction=DEFAULTS["min_region_fraction"])
+    return labels
+
+
+def score(prep: Prepared, runs: dict[int, np.ndarray], metrics: Sequence[str] | None = None,
+          only_k: int | None = None) -> dict[str, float | None]:
+    """The benchmark protocol: each human vs the run of its own count, mean over humans.
+
+    Parameters
+    ----------
+    runs : dict
+        k -> full-resolution triangle labels.
+    metrics : sequence of str, optional
+        Compute only these (``"ri"`` and/or ``"cd"``, cheap), instead of every metric.
+    only_k : int, optional
+        Score only the humans with this many segments.
+    """
+    V, F = prep.mesh.vertices, prep.mesh.faces
+    scores = []
+    for human, count in zip(prep.humans, prep.counts):
+        if only_k is not None and count != only_k:
+            continue
+        labels = runs[count] if count in runs else runs[min(runs, key=lambda k: abs(k - count))]
+        if metrics is None:
+            scores.append(compare(V, F, labels, human))
+        else:
+            row: dict[str, float | None] = {}
+            if "ri" in metrics:
+                row["ri"] = rand_index_error(labels, human)
+            if "cd" in metrics:
+                row["cd"] = cut_discrepancy(V, F, labels, human)
+            scores.append(row)
+    return mean_scores(scores)
+
+
+def base_parser(description: str, seeds: int, models_help: str | None = None,
+                jobs: bool = True) -> argparse.ArgumentParser:
+    """The options the proxy experiments share."""
+    parser = argparse.ArgumentParser(description=description,
+                                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    parser.add_argument("--psb", type=Path, default=psb_root(),
+                        help="benchmark folder (models.tsv, off/, seg/); default $MULTINMF_DATA/psb")
+    parser.add_argument("--models", default=None,
+                        help=models_help or "comma-separated model ids (default: the first model of "
+                                            "each category, in models.tsv order)")
+    parser.add_argument("--seeds", type=int, default=seeds, help="number of seeds (0 .. N-1)")
+    parser.add_argument("--out", type=Path, default=RESULTS, help="results folder")
+    parser.add_argument("--proxy-faces", type=int, default=DEFAULTS["proxy_faces"],
+                        help="face count of the decimated proxy (the pipeline's default)")
+    if jobs:
+        parser.add_argument("--jobs", type=int, default=2,
+                            help="worker processes (one model each, single-threaded BLAS)")
+    return parser
+
+
+# ---------------------------------------------------------------------------------------------
+# Parallel runs
+# ---------------------------------------------------------------------------------------------
 
 
 def limit_threads(n: int = 1):
@@ -170,8 +326,49 @@ def limit_threads(n: int = 1):
     return threadpool_limits(n)
 
 
+def _init_worker() -> None:
+    limit_threads(1)
+
+
+def iter_parallel(fn: Callable[[Any], Any], items: Sequence[Any], jobs: int) -> Iterator[Any]:
+    """``fn(item)`` for every item, yielded in order, over ``jobs`` single-threaded processes."""
+    if jobs <= 1 or len(items) <= 1:
+        yield from map(fn, items)
+        return
+    import multiprocessing as mp
+
+    with mp.get_context("fork").Pool(min(jobs, len(items)), initializer=_init_worker) as pool:
+        yield from pool.imap(fn, items)
+
+
+def run_parallel(fn: Callable[[Any], Any], items: Sequence[Any], jobs: int) -> list[Any]:
+    """``[fn(item) for item in items]``, in order, over ``jobs`` single-threaded processes."""
+    return list(iter_parallel(fn, items, jobs))
+
+
+def failure_row(fn: Callable[[tuple], dict[str, Any]]) -> Callable[[tuple], dict[str, Any]]:
+    """Decorate a per-model run ``fn((model, ...))`` so that a failure becomes a row with an
+    ``error`` (reported in the table, not fatal)."""
+    @functools.wraps(fn)
+    def run(item: tuple) -> dict[str, Any]:
+        try:
+            return fn(item)
+        except Exception as err:
+            model = item[0]
+            log(f"model {model.id}: FAILED ({type(err).__name__}: {err})")
+            return {"id": model.id, "category": model.category, "error": f"{type(err).__name__}: {err}"}
+
+    return run
+
+
+# ---------------------------------------------------------------------------------------------
+# Reports
+# ---------------------------------------------------------------------------------------------
+
+
 def log(message: str) -> None:
-    print(message, file=sys.stderr, flush=True)
+    """Progress line on stderr."""
+    print(f"[{time.strftime('%H:%M:%S')}] {message}", file=sys.stderr, flush=True)
 
 
 class Stopwatch:
@@ -198,21 +395,32 @@ def command_line() -> str:
     return " ".join(["python", shlex.quote(script_text), *map(shlex.quote, sys.argv[1:])])
 
 
+def _now() -> str:
+    return _dt.datetime.now().astimezone().strftime("%Y-%m-%d %H:%M %Z")
+
+
 def _git(*args: str) -> str | None:
     import subprocess
 
-    try:
-        out = subprocess.run(["git", *args], cwd=REPO, capture_output=True, text=True, timeout=30)
+    try:  # --no-optional-locks: never take the index lock (others may be using the checkout)
+        out = subprocess.run(["git", "--no-optional-locks", *args], cwd=REPO, capture_output=True,
+                             text=True, timeout=30)
     except (OSError, subprocess.SubprocessError):
         return None
     return out.stdout.rstrip("\n") if out.returncode == 0 else None
 
 
+def package_files(directory: Path) -> list[tuple[str, Path]]:
+    """``(relative posix name, path)`` of every Python source of a package tree, sorted."""
+    return sorted((path.relative_to(directory).as_posix(), path) for path in directory.rglob("*.py")
+                  if "__pycache__" not in path.parts)
+
+
 def _package_digests() -> dict[str, str]:
     import hashlib
 
-    return {path.name: hashlib.sha1(path.read_bytes()).hexdigest()
-            for path in sorted((REPO / "multinmf").glob("*.py"))}
+    return {name: hashlib.sha1(path.read_bytes()).hexdigest()
+            for name, path in package_files(REPO / "multinmf")}
 
 
 @dataclass
@@ -228,12 +436,16 @@ class CodeSnapshot:
     dirty: list[str]
     digests: dict[str, str]
 
+    #: The pipeline's modules, imported by :meth:`take` so that the run keeps the loaded versions.
+    MODULES = ("multinmf.api", "multinmf.factorize", "multinmf.multires", "multinmf.refine",
+               "multinmf.graphcut", "multinmf.nmf", "multinmf.metrics", "multinmf.spectral",
+               "multinmf.formats")
+
     @classmethod
     def take(cls) -> "CodeSnapshot":
         import importlib
 
-        for name in ("multinmf.segment", "multinmf.multires", "multinmf.refine",
-                     "multinmf.graphcut", "multinmf.nmf", "multinmf.metrics", "multinmf.spectral"):
+        for name in cls.MODULES:
             try:
                 importlib.import_module(name)
             except ImportError:
@@ -245,7 +457,7 @@ class CodeSnapshot:
 
     @property
     def fingerprint(self) -> str:
-        """Short hash of the package source (equal fingerprints = identical ``multinmf/*.py``)."""
+        """Short hash of the package source (equal fingerprints = identical ``multinmf/**.py``)."""
         import hashlib
 
         text = "".join(f"{name}:{digest};" for name, digest in sorted(self.digests.items()))
@@ -268,24 +480,53 @@ def provenance(snapshot: CodeSnapshot | None = None) -> str:
     given a :class:`CodeSnapshot`, the code state."""
     import multinmf
 
-    now = _dt.datetime.now().astimezone().strftime("%Y-%m-%d %H:%M %Z")
-    text = (f"Produced by `{command_line()}` on {now} (multinmf {multinmf.__version__}, "
+    text = (f"Produced by `{command_line()}` on {_now()} (multinmf {multinmf.__version__}, "
             f"data `{psb_root()}`).\n")
     if snapshot is not None:
         text += "\n" + snapshot.describe() + "\n"
     return text
 
 
+def header(title: str, notes: Sequence[str] = ()) -> list[str]:
+    """Title, the command that produced the file and the date (the proxy experiments' reports)."""
+    command = " ".join(shlex.quote(a) for a in [Path(sys.executable).name, *sys.argv])
+    lines = [f"# {title}", "",
+             f"Produced by `{command}` on {_now()} (single-threaded BLAS per process; `seconds` are CPU "
+             "seconds of that process, `time.process_time`, which on an idle core equal wall-clock and "
+             "stay meaningful on a loaded machine).", ""]
+    for note in notes:
+        lines += [note, ""]
+    return lines
+
+
 def fmt(value, digits: int = 3) -> str:
+    """A table cell: None and non-finite numbers as "–", ints as such, floats with ``digits``."""
     if value is None:
         return "–"
     if isinstance(value, (int, np.integer)):
         return str(int(value))
     if isinstance(value, (float, np.floating)):
-        if np.isnan(value):
+        if not np.isfinite(value):
             return "–"
         return f"{value:.{digits}f}"
     return str(value)
+
+
+def mean_of(values: Iterable[float | None]) -> float | None:
+    """Mean of the finite values (None and NaN left out); None when there are none."""
+    kept = [v for v in values if v is not None and np.isfinite(v)]
+    return float(np.mean(kept)) if kept else None
+
+
+def nanmean(values: Iterable[float]) -> float:
+    """Mean of the values that are not NaN; NaN when there are none."""
+    kept = [v for v in values if not np.isnan(v)]
+    return float(np.mean(kept)) if kept else float("nan")
+
+
+def categories(items: Sequence[Any]) -> list[str]:
+    """Categories of models (or of result rows with a ``category`` key), in order of appearance."""
+    return list(dict.fromkeys(m["category"] if isinstance(m, dict) else m.category for m in items))
 
 
 def markdown_table(header: Sequence[str], rows: Sequence[Sequence], digits: int | Sequence[int] = 3,
@@ -299,13 +540,17 @@ def markdown_table(header: Sequence[str], rows: Sequence[Sequence], digits: int 
     return "\n".join(lines) + "\n"
 
 
-def write_markdown(path: Path, text: str) -> Path:
-    """Write ``text`` to ``path`` (atomically), creating the directory."""
+def write_markdown(path: Path, text: str | Sequence[str]) -> Path:
+    """Write ``text`` (or lines, joined and ended by one newline) to ``path`` atomically,
+    creating the directory, and log it."""
+    if not isinstance(text, str):
+        text = "\n".join(text).rstrip() + "\n"
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp = path.with_name(path.name + ".tmp")
     tmp.write_text(text)
     tmp.replace(path)
+    log(f"wrote {path}")
     return path
 
 
@@ -317,10 +562,11 @@ class Checkpoint:
     def __init__(self, path: Path, fingerprint: str, key: str) -> None:
         self.path, self.fingerprint, self.key = Path(path), fingerprint, key
 
-    def load(self) -> dict[int, dict]:
+    def load(self) -> dict[str, dict]:
+        """Rows by model id."""
         import json
 
-        rows: dict[int, dict] = {}
+        rows: dict[str, dict] = {}
         if not self.path.is_file():
             return rows
         for line in self.path.read_text().splitlines():
@@ -329,7 +575,7 @@ class Checkpoint:
             except ValueError:
                 continue  # a line cut short by the interruption
             if entry.get("fingerprint") == self.fingerprint and entry.get("key") == self.key:
-                rows[int(entry["row"]["id"])] = entry["row"]
+                rows[str(entry["row"]["id"])] = entry["row"]
         return rows
 
     def reset(self) -> None:
@@ -347,3 +593,145 @@ class Checkpoint:
 
     def remove(self) -> None:
         self.path.unlink(missing_ok=True)
+
+
+# ---------------------------------------------------------------------------------------------
+# Rendering (figures.py, hierarchy.py): off-screen matplotlib, imported on first use
+# ---------------------------------------------------------------------------------------------
+
+ELEV, AZIM = 20.0, 125.0  #: the fixed camera (degrees): an oblique view from the -depth side
+PANEL = (2.0, 2.4)  #: inches per panel
+DPI = 80
+ZOOM = 1.3  #: mplot3d leaves a wide margin around the box; fill the panel instead
+
+
+def pyplot():
+    """``matplotlib.pyplot`` on the off-screen Agg backend."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+class View:
+    """A fixed orthographic view of one mesh: axis permutation, camera, head-light.
+
+    Longest extent vertical, shortest extent in depth.
+    """
+
+    def __init__(self, vertices: np.ndarray, elev: float = ELEV, azim: float = AZIM) -> None:
+        lo, hi = vertices.min(axis=0), vertices.max(axis=0)
+        extent = hi - lo
+        order = np.argsort(extent)  # shortest, middle, longest
+        depth, horizontal, vertical = order[0], order[1], order[2]
+        R = np.zeros((3, 3))
+        R[0, horizontal] = R[1, depth] = R[2, vertical] = 1.0  # plot x, y (depth), z (up)
+        if np.linalg.det(R) < 0:  # a permutation may mirror the shape: flip the depth axis
+            R[1] *= -1
+        self.R, self.center = R, (lo + hi) / 2
+        self.elev, self.azim = elev, azim
+        e, a = np.radians(elev), np.radians(azim)
+        self.light = np.array([np.cos(e) * np.cos(a), np.cos(e) * np.sin(a), np.sin(e)])
+        self.light = self.light + np.array([0.0, 0.0, 0.35])  # a little from above
+        self.light /= np.linalg.norm(self.light)
+
+    def transform(self, vertices: np.ndarray) -> np.ndarray:
+        return (vertices - self.center) @ self.R.T
+
+
+def draw(ax, view: View, vertices: np.ndarray, faces: np.ndarray, rgb: np.ndarray,
+         title: str | None = None) -> None:
+    """Draw a triangle mesh on a 3-D axis with per-face colours (``rgb`` (m, 3) in [0, 1]),
+    flat-shaded with the view's head-light."""
+    from mpl_toolkits.mplot3d.art3d import Poly3DCollection
+
+    P = view.transform(vertices)
+    tri = P[faces]
+    normal = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    normal /= np.maximum(np.linalg.norm(normal, axis=1, keepdims=True), 1e-300)
+    shade = 0.35 + 0.65 * np.abs(normal @ view.light)
+    colors = np.clip(rgb * shade[:, None], 0, 1)
+    collection = Poly3DCollection(tri, facecolors=colors, edgecolors="none", linewidths=0,
+                                  antialiased=False)
+    ax.add_collection3d(collection)
+    lo, hi = P.min(axis=0), P.max(axis=0)
+    pad = 0.02 * (hi - lo).max()
+    ax.set_xlim(lo[0] - pad, hi[0] + pad)
+    ax.set_ylim(lo[1] - pad, hi[1] + pad)
+    ax.set_zlim(lo[2] - pad, hi[2] + pad)
+    ax.set_box_aspect(hi - lo + 2 * pad, zoom=ZOOM)
+    ax.set_proj_type("ortho")
+    ax.view_init(elev=view.elev, azim=view.azim)
+    ax.set_axis_off()
+    if title:
+        ax.set_title(title, fontsize=8, pad=0)
+
+
+def panel_grid(rows: int, cols: int) -> tuple[Any, np.ndarray]:
+    """A figure of rows x cols 3-D axes, tightly packed."""
+    plt = pyplot()
+    fig = plt.figure(figsize=(PANEL[0] * cols, PANEL[1] * rows), dpi=DPI)
+    axes = np.empty((rows, cols), dtype=object)
+    for i in range(rows):
+        for j in range(cols):
+            axes[i, j] = fig.add_subplot(rows, cols, i * cols + j + 1, projection="3d")
+    fig.subplots_adjust(left=0, right=1, bottom=0, top=1 - 0.5 / (PANEL[1] * rows), wspace=0,
+                        hspace=0.06)
+    return fig, axes
+
+
+def title(fig, text: str, cols: int) -> None:
+    """A figure title wrapped to the figure's width."""
+    import textwrap
+
+    fig.suptitle("\n".join(textwrap.wrap(text, width=max(30, int(cols * PANEL[0] * 13)))), fontsize=8)
+
+
+def save(fig, path: Path) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=DPI, pil_kwargs={"optimize": True})
+    pyplot().close(fig)
+    log(f"wrote {path} ({path.stat().st_size / 1024:.0f} KB)")
+
+
+def label_rgb(color_index: np.ndarray) -> np.ndarray:
+    """Per-face colour indices -> (m, 3) floats from ``multinmf.colors.label_colors``."""
+    from multinmf.colors import label_colors
+
+    palette = label_colors(int(color_index.max()) + 1).astype(float) / 255
+    return palette[color_index]
+
+
+def heat_rgb(values: np.ndarray, cmap: str = "viridis") -> np.ndarray:
+    """Values in [0, 1] -> (m, 3) floats."""
+    return pyplot().get_cmap(cmap)(np.clip(values, 0, 1))[:, :3]
+
+
+def matched_colors(labels: np.ndarray, areas: np.ndarray, reference: np.ndarray | None = None,
+                   reference_colors: np.ndarray | None = None) -> np.ndarray:
+    """Colour index per label value, reusing the colour of the most-overlapping reference region.
+
+    Regions are taken by decreasing area; each takes its best-overlapping reference region's
+    colour unless an earlier (larger) region took it, else the smallest unused colour. Returns
+    an array ``c`` such that ``c[labels]`` colours the faces.
+    """
+    n = int(labels.max()) + 1
+    colors = np.full(n, -1, dtype=np.int64)
+    order = np.argsort(-np.bincount(labels, weights=areas, minlength=n), kind="stable")
+    used: set[int] = set()
+    if reference is not None:
+        m = int(reference.max()) + 1
+        overlap = np.zeros((n, m))
+        np.add.at(overlap, (labels, reference), areas)
+        for region in order:
+            best = int(reference_colors[np.argmax(overlap[region])])
+            if overlap[region].max() > 0 and best not in used:
+                colors[region] = best
+                used.add(best)
+    free = (c for c in range(10 * n + 100) if c not in used)
+    for region in order:
+        if colors[region] < 0:
+            colors[region] = next(free)
+    return colors

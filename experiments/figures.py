@@ -15,7 +15,7 @@ segment count clipped to [3, 8] (or ``--k``):
 
 Rendering is off-screen (matplotlib Agg, ``mpl_toolkits.mplot3d``), flat-shaded with a
 head-light, orthographic, one fixed view per model (longest extent vertical, shortest extent in
-depth). This module also holds the rendering helpers ``hierarchy.py`` imports.
+depth; the rendering helpers are in ``common.py``).
 
 Usage::
 
@@ -26,149 +26,22 @@ from __future__ import annotations
 
 import sys
 import time
+from pathlib import Path
 from typing import Any, Sequence
 
-import matplotlib
+import numpy as np
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-from mpl_toolkits.mplot3d.art3d import Poly3DCollection  # noqa: E402
-from threadpoolctl import threadpool_limits  # noqa: E402
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from common import (Model, View, base_parser, draw, heat_rgb, human_labels, label_rgb,  # noqa: E402
+                    limit_threads, load_models, log, matched_colors, panel_grid, prepare, project,
+                    require_psb, save, select_models, title)
 
-from nmf_vs_spectral import base_parser, discover, log, prepare, project, select_models  # noqa: E402
-
-from multinmf.io import label_colors  # noqa: E402
+from multinmf import segment_many  # noqa: E402
+from multinmf.formats import load_mesh  # noqa: E402
 from multinmf.nmf import default_regularization  # noqa: E402
+from multinmf.params import DEFAULTS  # noqa: E402
 
-ELEV, AZIM = 20.0, 125.0  #: the fixed camera (degrees): an oblique view from the -depth side
-PANEL = (2.0, 2.4)  #: inches per panel
-DPI = 80
-ZOOM = 1.3  #: mplot3d leaves a wide margin around the box; fill the panel instead
 DEFAULT_CATEGORIES = ("Human", "Octopus", "Hand")
-
-
-# ---------------------------------------------------------------------------------------------
-# Rendering helpers
-# ---------------------------------------------------------------------------------------------
-
-
-class View:
-    """A fixed orthographic view of one mesh: axis permutation, camera, head-light."""
-
-    def __init__(self, vertices: np.ndarray, elev: float = ELEV, azim: float = AZIM) -> None:
-        lo, hi = vertices.min(axis=0), vertices.max(axis=0)
-        extent = hi - lo
-        order = np.argsort(extent)  # shortest, middle, longest
-        depth, horizontal, vertical = order[0], order[1], order[2]
-        R = np.zeros((3, 3))
-        R[0, horizontal] = R[1, depth] = R[2, vertical] = 1.0  # plot x, y (depth), z (up)
-        if np.linalg.det(R) < 0:  # a permutation may mirror the shape: flip the depth axis
-            R[1] *= -1
-        self.R, self.center = R, (lo + hi) / 2
-        self.elev, self.azim = elev, azim
-        e, a = np.radians(elev), np.radians(azim)
-        self.light = np.array([np.cos(e) * np.cos(a), np.cos(e) * np.sin(a), np.sin(e)])
-        self.light = self.light + np.array([0.0, 0.0, 0.35])  # a little from above
-        self.light /= np.linalg.norm(self.light)
-
-    def transform(self, vertices: np.ndarray) -> np.ndarray:
-        return (vertices - self.center) @ self.R.T
-
-
-def draw(ax, view: View, vertices: np.ndarray, faces: np.ndarray, rgb: np.ndarray,
-         title: str | None = None) -> None:
-    """Draw a triangle mesh on a 3-D axis with per-face colours (``rgb`` (m, 3) in [0, 1])."""
-    P = view.transform(vertices)
-    tri = P[faces]
-    normal = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-    normal /= np.maximum(np.linalg.norm(normal, axis=1, keepdims=True), 1e-300)
-    shade = 0.35 + 0.65 * np.abs(normal @ view.light)
-    colors = np.clip(rgb * shade[:, None], 0, 1)
-    collection = Poly3DCollection(tri, facecolors=colors, edgecolors="none", linewidths=0,
-                                  antialiased=False)
-    ax.add_collection3d(collection)
-    lo, hi = P.min(axis=0), P.max(axis=0)
-    pad = 0.02 * (hi - lo).max()
-    ax.set_xlim(lo[0] - pad, hi[0] + pad)
-    ax.set_ylim(lo[1] - pad, hi[1] + pad)
-    ax.set_zlim(lo[2] - pad, hi[2] + pad)
-    ax.set_box_aspect(hi - lo + 2 * pad, zoom=ZOOM)
-    ax.set_proj_type("ortho")
-    ax.view_init(elev=view.elev, azim=view.azim)
-    ax.set_axis_off()
-    if title:
-        ax.set_title(title, fontsize=8, pad=0)
-
-
-def panel_grid(rows: int, cols: int) -> tuple[Any, np.ndarray]:
-    """A figure of rows x cols 3-D axes, tightly packed."""
-    fig = plt.figure(figsize=(PANEL[0] * cols, PANEL[1] * rows), dpi=DPI)
-    axes = np.empty((rows, cols), dtype=object)
-    for i in range(rows):
-        for j in range(cols):
-            axes[i, j] = fig.add_subplot(rows, cols, i * cols + j + 1, projection="3d")
-    fig.subplots_adjust(left=0, right=1, bottom=0, top=1 - 0.5 / (PANEL[1] * rows), wspace=0,
-                        hspace=0.06)
-    return fig, axes
-
-
-def title(fig, text: str, cols: int) -> None:
-    """A figure title wrapped to the figure's width."""
-    import textwrap
-
-    fig.suptitle("\n".join(textwrap.wrap(text, width=max(30, int(cols * PANEL[0] * 13)))), fontsize=8)
-
-
-def save(fig, path) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=DPI, pil_kwargs={"optimize": True})
-    plt.close(fig)
-    log(f"wrote {path} ({path.stat().st_size / 1024:.0f} KB)")
-
-
-def label_rgb(color_index: np.ndarray) -> np.ndarray:
-    """Per-face colour indices -> (m, 3) floats from ``multinmf.io.label_colors``."""
-    palette = label_colors(int(color_index.max()) + 1).astype(float) / 255
-    return palette[color_index]
-
-
-def heat_rgb(values: np.ndarray, cmap: str = "viridis") -> np.ndarray:
-    """Values in [0, 1] -> (m, 3) floats."""
-    return plt.get_cmap(cmap)(np.clip(values, 0, 1))[:, :3]
-
-
-def matched_colors(labels: np.ndarray, areas: np.ndarray, reference: np.ndarray | None = None,
-                   reference_colors: np.ndarray | None = None) -> np.ndarray:
-    """Colour index per label value, reusing the colour of the most-overlapping reference region.
-
-    Regions are taken by decreasing area; each takes its best-overlapping reference region's
-    colour unless an earlier (larger) region took it, else the smallest unused colour. Returns
-    an array ``c`` such that ``c[labels]`` colours the faces.
-    """
-    n = int(labels.max()) + 1
-    colors = np.full(n, -1, dtype=np.int64)
-    order = np.argsort(-np.bincount(labels, weights=areas, minlength=n), kind="stable")
-    used: set[int] = set()
-    if reference is not None:
-        m = int(reference.max()) + 1
-        overlap = np.zeros((n, m))
-        np.add.at(overlap, (labels, reference), areas)
-        for region in order:
-            best = int(reference_colors[np.argmax(overlap[region])])
-            if overlap[region].max() > 0 and best not in used:
-                colors[region] = best
-                used.add(best)
-    free = (c for c in range(10 * n + 100) if c not in used)
-    for region in order:
-        if colors[region] < 0:
-            colors[region] = next(free)
-    return colors
-
-
-# ---------------------------------------------------------------------------------------------
-# The figures
-# ---------------------------------------------------------------------------------------------
 
 
 def default_k(counts: Sequence[int]) -> int:
@@ -185,13 +58,11 @@ def _align(reference: np.ndarray, other: np.ndarray) -> np.ndarray:
 
 
 def memberships_figure(model, k: int | None, out, proxy_faces: int) -> dict[str, Any]:
-    from multinmf.segment import segment_problem
-
     start = time.process_time()
     prep = prepare(model, proxy_faces)
     k = k or default_k(prep.counts)
-    default = segment_problem(prep.problem, k)  # default λ, NNDSVD, HALS
-    plain = segment_problem(prep.problem, k, sparsity=0.0)
+    default = prep.solver.segment(k)  # the default λ, init and solver
+    plain = prep.solver.segment(k, sparsity=0.0)
     H1, H0 = default.memberships.astype(float), plain.memberships.astype(float)
     order = np.argsort(-H1.sum(axis=1), kind="stable")  # biggest factor first
     H1, W1 = H1[order], default.basis.astype(float)[:, order]
@@ -229,17 +100,13 @@ def memberships_figure(model, k: int | None, out, proxy_faces: int) -> dict[str,
 
 
 def segmentations_figure(models, ks: dict[str, int], out) -> None:
-    from multinmf.io import read_seg
-    from multinmf.mesh import load_mesh
-    from multinmf.segment import segment_many
-
     fig, axes = panel_grid(3, len(models))
     axes = axes.reshape(3, len(models))
     for j, model in enumerate(models):
         mesh = load_mesh(model.mesh_path)
         view = View(mesh.vertices)
         areas = mesh.face_areas
-        humans = [read_seg(p)[mesh.face_origin] for p in model.seg_paths]
+        humans = [h[mesh.face_origin] for h in human_labels(model, mesh)]
         k = ks[model.id]
         human = next((h for h in humans if len(np.unique(h)) == k), humans[0])
         human_colors = matched_colors(human, areas)
@@ -256,12 +123,11 @@ def segmentations_figure(models, ks: dict[str, int], out) -> None:
     save(fig, out / "figures" / "segmentations.png")
 
 
-def default_models(psb) -> list:
-    chosen = []
-    for category in DEFAULT_CATEGORIES:
-        found = [m for m in discover(psb) if m.category == category]
-        if found:
-            chosen.append(found[0])
+def default_models(psb) -> list[Model]:
+    """The first model of each of :data:`DEFAULT_CATEGORIES` (else the first three categories')."""
+    models = load_models(psb=psb)
+    chosen = [next(m for m in models if m.category == c) for c in DEFAULT_CATEGORIES
+              if any(m.category == c for m in models)]
     return chosen or select_models(psb, None)[:3]
 
 
@@ -272,11 +138,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--k", type=int, default=None,
                         help="factors per model (default: median human count clipped to [3, 8])")
     args = parser.parse_args(argv)
-    threadpool_limits(1)
-    if not (args.psb / "models.tsv").is_file():
-        sys.exit(f"PSB data not found at {args.psb}")
+    limit_threads(1)
+    require_psb(args.psb)
     models = select_models(args.psb, args.models) if args.models else default_models(args.psb)
-    log(f"figures: models {[m.id for m in models]} (--seeds is unused: the figures use seed 0)")
+    log(f"figures: models {[m.id for m in models]} "
+        f"(--seeds is unused: the figures use seed {DEFAULTS['random_state']})")
     ks = {}
     for model in models:
         log(f"memberships: model {model.id}")

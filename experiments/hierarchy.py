@@ -1,11 +1,12 @@
 """Experiment 3: hierarchy — one model segmented at k = 2 ... 12 on one shared affinity.
 
-The model's proxy and affinity are computed once (as in ``nmf_vs_spectral.py``); sparse NMF with
-the default settings (default λ, NNDSVD, HALS, seed 0) is run for every k, its labels projected
-to the full mesh (nearest proxy face + region post-processing). Writes ``hierarchy.png`` (one
-panel per k, plus a human segmentation; colours follow the largest-overlap region of the
-previous k so that a part keeps its colour as it splits) and ``hierarchy.md`` (k, regions, RI
-against all humans and against the humans with k segments).
+The model's proxy and affinity are computed once (``common.prepare``, as in
+``nmf_vs_spectral.py``); sparse NMF with the default settings (default λ, init and solver) is run
+for every k and seed (0 .. N-1), its labels projected to the full mesh (nearest proxy face +
+region post-processing). Writes ``hierarchy.png`` (one panel per k, plus a human segmentation;
+colours follow the largest-overlap region of the previous k so that a part keeps its colour as it
+splits) and ``hierarchy.md`` (k, regions, RI against all humans and against the humans with k
+segments).
 
 Usage::
 
@@ -16,16 +17,17 @@ from __future__ import annotations
 
 import sys
 import time
+from pathlib import Path
 from typing import Sequence
 
 import numpy as np
-from threadpoolctl import threadpool_limits
 
-from figures import View, draw, label_rgb, matched_colors, panel_grid, save, title
-from nmf_vs_spectral import (base_parser, fmt, header, human_rows, log, mean_of, prepare, project,
-                             rand_index_error, select_models, write_text)
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from common import (View, base_parser, draw, fmt, header, human_rows, label_rgb, limit_threads,  # noqa: E402
+                    log, matched_colors, mean_of, panel_grid, prepare, project, save, select_models,
+                    title, write_markdown)
 
-from multinmf.segment import segment_problem
+from multinmf.metrics import rand_index_error  # noqa: E402
 
 
 def parse_ks(text: str) -> list[int]:
@@ -44,7 +46,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                          models_help="the model id (default: the first model of models.tsv)")
     parser.add_argument("--ks", default="2-12", help="values of k, e.g. 2-12 or 3,5,8")
     args = parser.parse_args(argv)
-    threadpool_limits(1)
+    limit_threads(1)
     ks = parse_ks(args.ks)
     model = select_models(args.psb, args.models)[0]
     seeds = list(range(args.seeds))
@@ -56,7 +58,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         per_seed, labels0 = [], None
         for seed in seeds:
             start = time.process_time()
-            labels = project(prep, segment_problem(prep.problem, k, seed=seed).labels)
+            labels = project(prep, prep.solver.segment(k, random_state=seed).labels)
             seconds = time.process_time() - start
             same = [h for h, c in zip(prep.humans, prep.counts) if c == k]
             per_seed.append({"regions": int(labels.max()) + 1, "seconds": seconds,
@@ -69,7 +71,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         panels.append(labels0)
         log(f"k={k}: {row['regions']:.0f} regions, RI vs all humans {fmt(row['ri_all'])}")
 
-    # the figure: one panel per k (seed 0) and a human segmentation, 4 columns
+    # the figure: one panel per k (the first seed) and a human segmentation, 4 columns
     human = prep.humans[int(np.argmin([abs(c - ks[-1]) for c in prep.counts]))]
     n_panels = len(ks) + 1
     cols = 4
@@ -87,7 +89,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     for ax in list(axes.flat)[n_panels:]:
         ax.set_axis_off()
     title(fig, f"model {model.id} ({model.category}): sparse NMF at k = {ks[0]}…{ks[-1]} "
-          "on one affinity (default settings, seed 0)", cols)
+          f"on one affinity (default settings, seed {seeds[0]})", cols)
     save(fig, args.out / "hierarchy.png")
 
     human = human_rows([model])[model.id]
@@ -107,7 +109,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         lines.append(f"| {r['k']} | {fmt(r['regions'], 1 if len(seeds) > 1 else 0)} | {fmt(r['ri_all'])} | "
                      f"{fmt(r['ri_k'])} | {r['n_k']:.0f} | {fmt(r['seconds'], 2)} |")
     lines += ["", "![hierarchy](hierarchy.png)"]
-    write_text(args.out / "hierarchy.md", lines)
+    write_markdown(args.out / "hierarchy.md", lines)
     return 0
 
 

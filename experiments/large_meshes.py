@@ -5,8 +5,9 @@ teapot, …) and the 1M-face horse of the scaling benchmark (built and cached as
 ``bench_scaling.py``) is segmented with ``multinmf segment MESH -k 6 -o … --seg … --json …``
 (default multires pipeline) in a child process. Reported per mesh: faces, connected components,
 exit code, seconds, the region count, how many regions are not connected (must be 0) and how many
-regions are smaller than the pipeline's minimum region area (0.5 % of the surface) without being
-a whole connected component of the mesh (an unintended fragment; must be 0). Written to
+regions are smaller than the pipeline's minimum region area (``min_region_fraction`` of the
+surface) without being a whole connected component of the mesh (an unintended fragment; must be
+0). Written to
 ``experiments/results/large_meshes.md``.
 
 Usage::
@@ -30,12 +31,13 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import bench_scaling  # noqa: E402
 import common  # noqa: E402
 
+from multinmf.formats import MESH_EXTENSIONS, load_mesh  # noqa: E402
+from multinmf.formats.seg import read_seg  # noqa: E402
 from multinmf.graph import dual_graph  # noqa: E402
-from multinmf.io import read_seg  # noqa: E402
 from multinmf.labels import pieces_per_label  # noqa: E402
-from multinmf.mesh import MESH_EXTENSIONS, load_mesh  # noqa: E402
+from multinmf.params import DEFAULTS  # noqa: E402
 
-MIN_REGION_FRACTION = 0.005  # Params.min_region_fraction
+MIN_REGION_FRACTION = DEFAULTS["min_region_fraction"]
 
 
 def check_regions(mesh_path: Path, seg_path: Path) -> dict:
@@ -57,7 +59,7 @@ def check_regions(mesh_path: Path, seg_path: Path) -> dict:
 
 def segment(mesh_path: Path, k: int, workdir: Path) -> dict:
     out = {ext: workdir / f"{mesh_path.stem}.{ext}" for ext in ("ply", "seg", "json")}
-    command = [*bench_scaling.cli_command(), "segment", str(mesh_path), "-k", str(k), "-o", str(out["ply"]),
+    command = [*common.cli_command(), "segment", str(mesh_path), "-k", str(k), "-o", str(out["ply"]),
                "--seg", str(out["seg"]), "--json", str(out["json"]), "--quiet"]
     start = time.perf_counter()
     done = subprocess.run(command, capture_output=True, text=True)
@@ -80,7 +82,7 @@ def main(argv: list[str] | None = None) -> int:
     if not meshes_dir.is_dir():
         sys.exit(f"skipped: meshes not found at {meshes_dir} (set MULTINMF_DATA)")
     meshes = sorted(p for p in meshes_dir.iterdir() if p.suffix.lower() in MESH_EXTENSIONS)
-    meshes.append(bench_scaling.build_mesh(meshes_dir / "horse.ply", args.horse_faces, bench_scaling.cache_dir()))
+    meshes.append(bench_scaling.build_mesh(meshes_dir / "horse.ply", args.horse_faces, common.cache_dir()))
     rows = []
     with tempfile.TemporaryDirectory(prefix="multinmf-large-") as tmp:
         for path in meshes:
@@ -96,16 +98,16 @@ def main(argv: list[str] | None = None) -> int:
         "# Scale robustness on real meshes", "", common.provenance(),
         f"`multinmf segment MESH -k {args.k} -o OUT.ply --seg OUT.seg --json OUT.json --quiet` "
         "(default multires pipeline) in a child process; regions checked on the written .seg with "
-        "the mesh's dual graph. *small*: regions under 0.5 % of the surface (the pipeline's minimum "
-        "region area); *fragments*: small regions that are not a whole connected component of the "
-        "mesh (unintended; a small separate component is its own region by design).", "",
+        f"the mesh's dual graph. *small*: regions under {100 * MIN_REGION_FRACTION:g} % of the surface "
+        "(the pipeline's minimum region area); *fragments*: small regions that are not a whole "
+        "connected component of the mesh (unintended; a small separate component is its own region "
+        "by design).", "",
         common.markdown_table(["mesh", "faces", "components", "exit", "seconds", "regions",
                                "disconnected regions", "small regions", "fragments"], table,
                               digits=[0, 0, 0, 0, 1, 0, 0, 0, 0]),
         f"Every mesh segmented, every region connected, no unintended fragment: **{'yes' if ok else 'NO'}**.",
         ""] + [f"- {r['mesh']}: {r['error']}" for r in rows if r["exit"]])
     common.write_markdown(args.out, text + "\n")
-    common.log(f"wrote {args.out}")
     return 0 if ok else 1
 
 

@@ -2,7 +2,7 @@
 
 On the PSB models small enough for the dense full-resolution method, k is the most common segment
 count among the model's human segmentations (ties -> smaller), and the mesh is segmented with
-``resolution="full"`` and ``resolution="multires"`` (default parameters otherwise, seed 0).
+``resolution="full"`` and ``resolution="multires"`` (default parameters otherwise).
 Reported per model: the Rand index between the two label sets, each one's benchmark Rand index
 error against the humans, and the seconds. Writes ``<out>/multires_agreement.md``
 (``multires_agreement_<affinity>.md`` with ``--affinity``, to study one affinity kind).
@@ -25,56 +25,51 @@ from pathlib import Path
 
 import numpy as np
 
-from multinmf.affinity import AFFINITIES
-
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import common  # noqa: E402
 
-DEFAULT_MODELS = (341, 243, 43, 241, 203, 42)
-SEED = 0
+from multinmf import segment  # noqa: E402
+from multinmf.affinity import AFFINITIES  # noqa: E402
+from multinmf.formats import load_mesh  # noqa: E402
+from multinmf.metrics import compare  # noqa: E402
+from multinmf.params import DEFAULTS  # noqa: E402
+
+DEFAULT_MODELS = ("341", "243", "43", "241", "203", "42")
 AGREEMENT_TARGET = 0.95
 RI_TOLERANCE = 0.01
 
 
-def run_model(model: common.Model, control: bool = True, affinity: str = "adaptive") -> dict:
-    from multinmf.metrics import compare
-    from multinmf.segment import segment
-
-    k = model.common_k()
-    row = {"id": model.id, "category": model.category, "faces": model.n_faces, "k": k,
-           "humans": len(model.humans)}
+def run_model(model: common.Model, control: bool = True, affinity: str = DEFAULTS["affinity"]) -> dict:
+    mesh = load_mesh(model.mesh_path)
+    humans = common.human_labels(model, mesh, strict=False)
+    k = common.mode_k(common.segment_counts(humans))
+    row = {"id": model.id, "category": model.category, "faces": mesh.n_source_faces, "k": k,
+           "humans": len(humans)}
     labels = {}
     for resolution in ("full", "multires"):
         clock = common.Stopwatch()
-        result = segment(model.mesh, None, k, resolution=resolution, affinity=affinity, seed=SEED)
+        result = segment(mesh, None, k, resolution=resolution, affinity=affinity)
         row[f"{resolution}_s"], row[f"{resolution}_cpu"] = clock(), clock.cpu()
         labels[resolution] = result.labels
         row[f"{resolution}_regions"] = result.n_regions
-        scores = common.score_against_humans(model, result.labels)
+        scores = common.score_against_humans(mesh, humans, result.labels)
         row[f"{resolution}_ri"] = scores["ri"]
         row[f"{resolution}_cd"] = scores["cd"]
-    mesh = model.mesh
     row["agreement"] = 1.0 - compare(mesh.vertices, mesh.faces, labels["multires"], labels["full"])["ri"]
     row["control_agreement"] = row["control_ri"] = float("nan")
     if control:
         # Control: the multires pipeline with a proxy as large as the mesh (no decimation).
         # It isolates the effect of decimation from the rest of the pipeline (projection,
         # refinement, clean-up), which should then reproduce the full-resolution labels.
-        result = segment(mesh, None, k, resolution="multires", proxy_faces=mesh.n_faces,
-                         affinity=affinity, seed=SEED)
+        result = segment(mesh, None, k, resolution="multires", proxy_faces=mesh.n_faces, affinity=affinity)
         row["control_agreement"] = 1.0 - compare(mesh.vertices, mesh.faces, result.labels,
                                                  labels["full"])["ri"]
-        row["control_ri"] = common.score_against_humans(model, result.labels)["ri"]
+        row["control_ri"] = common.score_against_humans(mesh, humans, result.labels)["ri"]
     return row
 
 
-def _nanmean(values) -> float:
-    values = [v for v in values if not np.isnan(v)]
-    return float(np.mean(values)) if values else float("nan")
-
-
 def report(rows: list[dict], elapsed: float, snapshot: "common.CodeSnapshot | None" = None,
-           affinity: str = "adaptive") -> str:
+           affinity: str = DEFAULTS["affinity"]) -> str:
     header = ["model", "category", "faces", "k", "regions full", "regions multires",
               "agreement (RI)", "RI err full", "RI err multires", "CD full", "CD multires",
               "s full", "s multires", "CPU s full", "CPU s multires",
@@ -83,7 +78,7 @@ def report(rows: list[dict], elapsed: float, snapshot: "common.CodeSnapshot | No
             "multires_s", "full_cpu", "multires_cpu", "control_agreement", "control_ri"]
     table = [[r["id"], r["category"], r["faces"], r["k"], r["full_regions"], r["multires_regions"],
               *(r[key] for key in keys)] for r in rows]
-    means = {key: _nanmean([r[key] for r in rows]) for key in keys}
+    means = {key: common.nanmean([r[key] for r in rows]) for key in keys}
     table.append(["**mean**", "", int(round(np.mean([r["faces"] for r in rows]))), "", "", "",
                   *(means[key] for key in keys)])
 
@@ -124,9 +119,9 @@ def report(rows: list[dict], elapsed: float, snapshot: "common.CodeSnapshot | No
         f"Models {', '.join(str(r['id']) for r in rows)} (small enough for the dense "
         "full-resolution method). k = the most common segment count among the model's human "
         f"segmentations (ties -> smaller). `segment(mesh, None, k, resolution=..., "
-        f"affinity=\"{affinity}\", seed={SEED})` "
-        "with default parameters otherwise (multires: proxy of about 3000 faces, graph-cut "
-        "refinement). Agreement = 1 − `compare(V, F, multires, full)[\"ri\"]`, the Rand index "
+        f"affinity=\"{affinity}\", random_state={DEFAULTS['random_state']})` "
+        f"with default parameters otherwise (multires: proxy of about {DEFAULTS['proxy_faces']} faces, "
+        "graph-cut refinement). Agreement = 1 − `compare(V, F, multires, full)[\"ri\"]`, the Rand index "
         "between the two label sets (1 = identical partitions). RI err / CD: mean over the "
         "model's human segmentations of `compare(V, F, ours, human)`; lower is better. "
         "Seconds are wall time of `segment()` (CPU s: this process's CPU time; the machine is "
@@ -146,11 +141,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--no-control", action="store_true",
                         help="skip the control run (multires without decimation)")
     parser.add_argument("--threads", type=int, default=1, help="BLAS threads (default 1)")
-    parser.add_argument("--affinity", default="adaptive", choices=AFFINITIES,
-                        help="affinity of both runs (default: the pipeline's, adaptive)")
+    parser.add_argument("--affinity", default=DEFAULTS["affinity"], choices=AFFINITIES,
+                        help=f"affinity of both runs (default: the pipeline's, {DEFAULTS['affinity']})")
     args = parser.parse_args(argv)
 
-    models = common.list_models(common.parse_ids(args.models) or list(DEFAULT_MODELS))
+    models = common.load_models(common.parse_ids(args.models) or list(DEFAULT_MODELS))
     common.limit_threads(args.threads)
     snapshot = common.CodeSnapshot.take()
     clock = common.Stopwatch()
@@ -158,15 +153,13 @@ def main(argv: list[str] | None = None) -> int:
     for i, model in enumerate(models, 1):
         row = run_model(model, control=not args.no_control, affinity=args.affinity)
         rows.append(row)
-        model.release()
         common.log(f"[{i}/{len(models)}] model {model.id} ({row['faces']} faces, k={row['k']}): "
                    f"agreement {row['agreement']:.3f}, RI err full {row['full_ri']:.3f} "
                    f"multires {row['multires_ri']:.3f}; control agreement "
                    f"{row['control_agreement']:.3f}; {row['full_s']:.1f} s + "
                    f"{row['multires_s']:.1f} s; elapsed {clock() / 60:.1f} min")
-    name = "multires_agreement" + ("" if args.affinity == "adaptive" else f"_{args.affinity}")
-    path = common.write_markdown(args.out / f"{name}.md", report(rows, clock(), snapshot, args.affinity))
-    common.log(f"wrote {path}")
+    name = "multires_agreement" + ("" if args.affinity == DEFAULTS["affinity"] else f"_{args.affinity}")
+    common.write_markdown(args.out / f"{name}.md", report(rows, clock(), snapshot, args.affinity))
     return 0
 
 

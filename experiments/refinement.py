@@ -24,35 +24,37 @@ import csv
 import sys
 from pathlib import Path
 
-import numpy as np
-
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import common  # noqa: E402
 
+from multinmf import segment  # noqa: E402
+from multinmf.formats import load_mesh  # noqa: E402
+from multinmf.params import DEFAULTS  # noqa: E402
+
+#: Overrides of the default pipeline (whose ``refine`` is on, ``patch_nmf`` off).
 VARIANTS = {
     "plain": dict(refine=False),
-    "graphcut": dict(refine=True),
-    "patch_nmf": dict(refine=True, patch_nmf=True),
+    "graphcut": dict(),
+    "patch_nmf": dict(patch_nmf=True),
 }
 LABELS = {
     "plain": "plain projection",
     "graphcut": "graph cut (default)",
     "patch_nmf": "patch NMF + graph cut",
 }
-SEED = 0
 
 
 def run_model(model: common.Model) -> dict:
-    from multinmf.segment import segment
-
-    k = model.common_k()
-    row = {"id": model.id, "category": model.category, "faces": model.n_faces, "k": k,
-           "humans": len(model.humans)}
+    mesh = load_mesh(model.mesh_path)
+    humans = common.human_labels(model, mesh, strict=False)
+    k = common.mode_k(common.segment_counts(humans))
+    row = {"id": model.id, "category": model.category, "faces": mesh.n_source_faces, "k": k,
+           "humans": len(humans)}
     for name, options in VARIANTS.items():
         clock = common.Stopwatch()
-        result = segment(model.mesh, None, k, seed=SEED, **options)
+        result = segment(mesh, None, k, **options)
         seconds, cpu = clock(), clock.cpu()
-        scores = common.score_against_humans(model, result.labels)
+        scores = common.score_against_humans(mesh, humans, result.labels)
         row[f"{name}_cd"] = scores["cd"]
         row[f"{name}_ri"] = scores["ri"]
         row[f"{name}_regions"] = result.n_regions
@@ -62,8 +64,7 @@ def run_model(model: common.Model) -> dict:
 
 
 def mean(rows: list[dict], key: str) -> float:
-    values = [r[key] for r in rows if not np.isnan(r[key])]
-    return float(np.mean(values)) if values else float("nan")
+    return common.nanmean(r[key] for r in rows)
 
 
 def report(rows: list[dict], elapsed: float, snapshot: "common.CodeSnapshot | None" = None,
@@ -118,7 +119,8 @@ def report(rows: list[dict], elapsed: float, snapshot: "common.CodeSnapshot | No
         "## Setup\n",
         f"{len(rows)} models. k = the most common segment count among each model's human "
         "segmentations (ties -> smaller). Default multiresolution parameters (proxy of about "
-        f"3000 faces), seed {SEED}; three variants, each a complete run of the pipeline:\n",
+        f"{DEFAULTS['proxy_faces']} faces), seed {DEFAULTS['random_state']}; three variants, each a "
+        "complete run of the pipeline:\n",
         "* **plain** — `refine=False`: every face takes the label of its nearest proxy face;",
         "* **graphcut** — `refine=True` (default): graph cut in a band around the projected cuts;",
         "* **patch_nmf** — `refine=True, patch_nmf=True`: patch-local NMF memberships in the band, "
@@ -164,11 +166,11 @@ def main(argv: list[str] | None = None) -> int:
                         "from <out>/refinement.partial.jsonl")
     args = parser.parse_args(argv)
 
-    models = common.list_models(common.parse_ids(args.models))
+    models = common.load_models(common.parse_ids(args.models))
     common.limit_threads(args.threads)
     snapshot = common.CodeSnapshot.take()
     checkpoint = common.Checkpoint(args.out / "refinement.partial.jsonl", snapshot.fingerprint,
-                                   key=f"seed={SEED};variants={sorted(VARIANTS.items())}")
+                                   key=f"seed={DEFAULTS['random_state']};variants={sorted(VARIANTS.items())}")
     done = checkpoint.load() if args.resume else {}
     if not args.resume:
         checkpoint.reset()
@@ -182,17 +184,14 @@ def main(argv: list[str] | None = None) -> int:
             row = run_model(model)
             checkpoint.add(row)
         rows.append(row)
-        model.release()
         common.log(f"[{i}/{len(models)}] model {model.id} ({model.category}, {row['faces']} faces, "
                    f"k={row['k']}): RI err plain {row['plain_ri']:.3f} graphcut {row['graphcut_ri']:.3f} "
                    f"patch {row['patch_nmf_ri']:.3f}; "
                    f"{row['plain_s'] + row['graphcut_s'] + row['patch_nmf_s']:.1f} s; "
                    f"elapsed {clock() / 60:.1f} min")
     write_tsv(args.out / "refinement.tsv", rows)
-    path = common.write_markdown(args.out / "refinement.md",
-                                 report(rows, clock(), snapshot, resumed))
+    common.write_markdown(args.out / "refinement.md", report(rows, clock(), snapshot, resumed))
     checkpoint.remove()
-    common.log(f"wrote {path}")
     return 0
 
 

@@ -2,7 +2,7 @@
 labels.
 
 For every model (default: the first models of the first four categories): the proxy's Markov
-matrix S = diag(row_scale) A (as in ``nmf_vs_spectral.py``), k = the most frequent human segment
+matrix S = diag(row_scale) A (``common.prepare``, as in ``nmf_vs_spectral.py``), k = the most frequent human segment
 count, the default (λ, μ) of ``default_regularization`` and one common start (the package's
 NNDSVD initialisation, ``sparse_nmf(..., max_iter=0)``). Solvers:
 
@@ -19,8 +19,8 @@ labels, and removes the sklearn gauge drift). Each solver is run from the common
 geometric schedule of iteration budgets (tol = 0), each run timed from scratch (CPU seconds),
 so the "time to reach" a target is an exact measurement at the schedule's resolution (×1.5). The
 target is within 1 % (``--within``) of the best final balanced objective among the solvers. A
-second run per solver uses its own default stopping rule (multinmf: tol 1e-3, 200 iterations;
-sklearn: tol 1e-4, 200 iterations). Labels are the argmax of H on the proxy (no post-processing);
+second run per solver uses its own default stopping rule (the defaults ``max_iter`` and ``tol``
+of ``sparse_nmf`` and of scikit-learn's ``NMF``). Labels are the argmax of H on the proxy (no post-processing);
 agreement is the Rand index (1 = identical) with ``hals``.
 
 Usage::
@@ -30,21 +30,39 @@ Usage::
 
 from __future__ import annotations
 
+import inspect
 import sys
 import time
 import warnings
+from pathlib import Path
 from typing import Any, Callable, Sequence
 
 import numpy as np
-from threadpoolctl import threadpool_limits
 
-from nmf_vs_spectral import (Model, base_parser, fmt, header, log, mean_of, prepare, rand_agreement,
-                             run_parallel, select_models, write_text)
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from common import (Model, base_parser, fmt, header, limit_threads, log, mean_of, prepare,  # noqa: E402
+                    rand_agreement, run_parallel, select_models, write_markdown)
 
-from multinmf.nmf import default_regularization, objective, sparse_nmf
+from multinmf.nmf import default_regularization, objective, sparse_nmf  # noqa: E402
 
 SOLVERS = ("hals", "anls", "sk-cd", "sk-mu")
-DEFAULT_STOP = {"hals": (200, 1e-3), "anls": (200, 1e-3), "sk-cd": (200, 1e-4), "sk-mu": (200, 1e-4)}
+
+
+def default_stop(function: Callable) -> tuple[int, float]:
+    """``(max_iter, tol)`` defaults of a solver function or class."""
+    parameters = inspect.signature(function).parameters
+    return parameters["max_iter"].default, parameters["tol"].default
+
+
+def _sklearn_nmf():
+    from sklearn.decomposition import NMF
+
+    return NMF
+
+
+#: Each solver's own stopping rule: multinmf's ``sparse_nmf`` and scikit-learn's ``NMF`` defaults.
+DEFAULT_STOP = {"hals": default_stop(sparse_nmf), "anls": default_stop(sparse_nmf),
+                "sk-cd": default_stop(_sklearn_nmf()), "sk-mu": default_stop(_sklearn_nmf())}
 
 
 def schedule(max_iter: int, ratio: float = 1.5) -> list[int]:
@@ -98,7 +116,7 @@ def run_model(item: tuple[Model, int, int]) -> dict[str, Any]:
     S = rs[:, None] * A.astype(np.float64)
     lam, mu = default_regularization(n, n, k, mean_row_sum=float(S.sum(axis=1).mean()))
     start = time.process_time()
-    init = sparse_nmf(A, k, row_scale=rs, symmetric=True, max_iter=0, init="nndsvd", seed=0)
+    init = sparse_nmf(A, k, row_scale=rs, symmetric=True, max_iter=0, init="nndsvd")
     init_seconds = time.process_time() - start
     W0, H0 = init.W, init.H
     solvers = make_solvers(A, rs, S, k, lam, mu, W0, H0)
@@ -140,6 +158,20 @@ def run_model(item: tuple[Model, int, int]) -> dict[str, Any]:
     return out
 
 
+def _power(value: float) -> str:
+    """1e-3 -> "1e-3"."""
+    return f"{value:.0e}".replace("e-0", "e-").replace("e+0", "e")
+
+
+def stop_rule() -> str:
+    """The default stopping rules in words, e.g. "multinmf tol 1e-3, sklearn tol 1e-4; 200 iterations"."""
+    (ours_iter, ours_tol), (sk_iter, sk_tol) = DEFAULT_STOP["hals"], DEFAULT_STOP["sk-cd"]
+    if ours_iter == sk_iter:
+        return f"multinmf tol {_power(ours_tol)}, sklearn tol {_power(sk_tol)}; {ours_iter} iterations"
+    return (f"multinmf tol {_power(ours_tol)}, {ours_iter} iterations; sklearn tol {_power(sk_tol)}, "
+            f"{sk_iter} iterations")
+
+
 def time_to(trace: list[dict], target: float) -> dict | None:
     return next((t for t in trace if t["balanced"] <= target), None)
 
@@ -157,7 +189,7 @@ def report(rows: list[dict], within: float, max_iter: int) -> list[str]:
         "(tol = 0) at each budget of a ×1.5 schedule up to "
         f"{max_iter} iterations, so *time to target* is exact at the schedule's resolution; the target "
         f"is the best balanced objective reached by any solver (any run) + {100 * within:g} %. *Default "
-        "stop*: the solver's own rule (multinmf tol 1e-3, sklearn tol 1e-4; 200 iterations). "
+        f"stop*: the solver's own rule ({stop_rule()}). "
         "*Agreement*: Rand index (1 = identical) of the argmax labels of H on the proxy with those "
         "of `hals` (final / default-stop runs). Gaps are (f − best) / best."])
     lines += ["## Summary (means over models)", "",
@@ -214,12 +246,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--within", type=float, default=0.01,
                         help="target: best final objective × (1 + within)")
     args = parser.parse_args(argv)
-    threadpool_limits(1)
+    limit_threads(1)
     models = select_models(args.psb, args.models, first_n=4)
     log(f"solvers: models {[m.id for m in models]}, budgets {schedule(args.max_iter)} "
         f"(--seeds is unused: one common NNDSVD start)")
     rows = run_parallel(run_model, [(m, args.max_iter, args.proxy_faces) for m in models], args.jobs)
-    write_text(args.out / "solvers.md", report(rows, args.within, args.max_iter))
+    write_markdown(args.out / "solvers.md", report(rows, args.within, args.max_iter))
     return 0
 
 

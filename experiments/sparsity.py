@@ -1,8 +1,8 @@
 """Experiment 2: the sparsity sweep — benchmark scores and label consistency across seeds vs λ.
 
-For every model: the shared proxy and affinity (as in ``nmf_vs_spectral.py``); k is the most
-frequent human segment count; sparse NMF with *random* initialisation is run for λ = 0, 0.1, 1,
-10 and 100 times the default λ (``multinmf.nmf.default_regularization``; μ stays at its default)
+For every model: the shared proxy and affinity (``common.prepare``, as in ``nmf_vs_spectral.py``);
+k is the most frequent human segment count; sparse NMF with *random* initialisation is run for
+λ = 0, 0.1, 1, 10 and 100 times the default λ (``multinmf.nmf.default_regularization``; μ stays at its default)
 and for every seed. Reported per λ: the benchmark RI and CD against the humans of that count, the
 consistency of the labels across seeds (mean pairwise Rand index between the runs' full-resolution
 labels, 1 = identical partitions) and the fraction of near-zero memberships (normalised columns of
@@ -18,33 +18,24 @@ from __future__ import annotations
 import itertools
 import sys
 import time
+from pathlib import Path
 from typing import Any, Sequence
 
 import numpy as np
-from threadpoolctl import threadpool_limits
 
-from nmf_vs_spectral import (Model, base_parser, categories, fmt, header, human_rows, log, mean_of,
-                             prepare, project, rand_agreement, run_parallel, score, select_models,
-                             write_text)
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from common import (Model, base_parser, categories, failure_row, fmt, header, human_rows,  # noqa: E402
+                    limit_threads, log, mean_of, prepare, project, rand_agreement, run_parallel, score,
+                    select_models, write_markdown)
 
-from multinmf.nmf import default_regularization
-from multinmf.segment import segment_problem
+from multinmf.nmf import default_regularization  # noqa: E402
 
 FACTORS = (0.0, 0.1, 1.0, 10.0, 100.0)
 NEAR_ZERO = 1e-3
 
 
-def run_model(item: tuple) -> dict[str, Any]:
-    """One model's runs; a failure is reported in the table, not fatal."""
-    try:
-        return _run_model(item)
-    except Exception as err:
-        model = item[0]
-        log(f"model {model.id}: FAILED ({type(err).__name__}: {err})")
-        return {"id": model.id, "category": model.category, "error": f"{type(err).__name__}: {err}"}
-
-
-def _run_model(item: tuple[Model, list[int], list[float], int]) -> dict[str, Any]:
+@failure_row
+def run_model(item: tuple[Model, list[int], list[float], int]) -> dict[str, Any]:
     model, seeds, factors, proxy_faces = item
     prep = prepare(model, proxy_faces)
     k = prep.mode_k
@@ -58,7 +49,7 @@ def _run_model(item: tuple[Model, list[int], list[float], int]) -> dict[str, Any
         labels, rows = [], []
         for seed in seeds:
             start = time.process_time()
-            seg = segment_problem(prep.problem, k, sparsity=factor * lam0, init="random", seed=seed)
+            seg = prep.solver.segment(k, sparsity=factor * lam0, init="random", random_state=seed)
             full = project(prep, seg.labels)
             seconds = time.process_time() - start
             labels.append(full)
@@ -125,7 +116,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--factors", default=",".join(f"{f:g}" for f in FACTORS),
                         help="λ as multiples of the default λ₀")
     args = parser.parse_args(argv)
-    threadpool_limits(1)
+    limit_threads(1)
     if args.seeds < 2:
         parser.error("--seeds must be at least 2 (consistency compares seeds)")
     factors = [float(f) for f in args.factors.split(",")]
@@ -134,7 +125,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     log(f"sparsity: {len(models)} models, seeds {seeds}, factors {factors}, {args.jobs} jobs")
     rows = run_parallel(run_model, [(m, seeds, factors, args.proxy_faces) for m in models], args.jobs)
     human = human_rows(models, args.jobs)
-    write_text(args.out / "sparsity.md", report(rows, human, seeds, factors))
+    write_markdown(args.out / "sparsity.md", report(rows, human, seeds, factors))
     return 0 if all("error" not in r for r in rows) else 1
 
 

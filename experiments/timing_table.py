@@ -17,23 +17,20 @@ import sys
 import time
 from pathlib import Path
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import common  # noqa: E402
 
-from multinmf import datasets
-from multinmf.affinity import prepare_affinity
-from multinmf.metrics import compare
-from multinmf.mesh import as_mesh
-from multinmf.segment import segment_problem
-
-RESULTS = Path(__file__).resolve().parent / "results"
+from multinmf import SegmentationSolver, datasets  # noqa: E402
+from multinmf.metrics import compare  # noqa: E402
 
 
 def time_once(shape) -> dict[str, float]:
     """Seconds per stage of one full-resolution run, plus the anls NMF on the same matrix."""
-    problem = prepare_affinity(as_mesh(shape.vertices, shape.faces))
-    row = dict(problem.timings)
+    segmenter = SegmentationSolver(shape.vertices, shape.faces, resolution="full", affinity="gaussian")
+    row = dict(segmenter.problems[0].timings)
     for solver in ("hals", "anls"):
         start = time.perf_counter()
-        result = segment_problem(problem, shape.n_parts, solver=solver)
+        result = segmenter.segment(shape.n_parts, solver=solver)
         row[f"{solver}_total"] = time.perf_counter() - start
         row[f"{solver}_nmf"] = result.timings["nmf"]
         row[f"{solver}_iter"] = result.n_iter
@@ -46,7 +43,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--sizes", default="2000,5000,10000")
     parser.add_argument("--repeats", type=int, default=3)
-    parser.add_argument("--out", type=Path, default=RESULTS / "timing.md")
+    parser.add_argument("--out", type=Path, default=common.RESULTS / "timing.md")
     args = parser.parse_args(argv)
     sizes = [int(s) for s in args.sizes.split(",")]
     rows = []

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .errors import MemoryBudgetError
-from .graph import DualGraph, dual_graph, full_distance_bytes, geodesic_distances, local_distances
+from .graph import DELTA, ETA, DualGraph, dual_graph, full_distance_bytes, geodesic_distances, local_distances
 from .mesh import Mesh
 from .progress import Timer, progress_bar
 from .validation import (check_choice, check_non_negative, check_positive, check_unit_interval, format_bytes,
@@ -183,8 +183,8 @@ def prepare_affinity(
     mesh: Mesh,
     *,
     affinity: str = "gaussian",
-    delta: float = 0.03,
-    eta: float = 0.15,
+    delta: float = DELTA,
+    eta: float = ETA,
     angular: str = "angle",
     sigma: float | None = None,
     area_weighted: bool = False,
@@ -217,8 +217,8 @@ def prepare_affinities(
     mesh: Mesh,
     *,
     affinity: str = "gaussian",
-    delta: float = 0.03,
-    eta: float = 0.15,
+    delta: float = DELTA,
+    eta: float = ETA,
     angular: str = "angle",
     sigma: float | None = None,
     area_weighted: bool = False,

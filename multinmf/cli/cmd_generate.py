@@ -7,14 +7,15 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from ..datasets import SHAPES
+from ..datasets import DEFAULT_FACES, SHAPES
 from .options import positive_int
 
 
 def add_parser(commands: Any) -> argparse.ArgumentParser:
     gen = commands.add_parser("generate", help="write a synthetic mesh with its ground-truth parts")
     gen.add_argument("shape", choices=list(SHAPES))
-    gen.add_argument("--faces", type=positive_int, default=3000, help="face count (default 3000)")
+    gen.add_argument("--faces", type=positive_int, default=DEFAULT_FACES,
+                     help=f"face count (default {DEFAULT_FACES})")
     gen.add_argument("-o", "--output", type=Path, required=True, help="mesh to write (.off)")
     gen.add_argument("--seg", type=Path, help="write the true part of every face (.seg)")
     return gen

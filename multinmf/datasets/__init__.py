@@ -45,6 +45,7 @@ from ..errors import ParameterError
 from .isosurface import Spec, capsule, ellipsoid, extract, is_clean, rounded_box
 
 __all__ = [
+    "DEFAULT_FACES",
     "SHAPES",
     "SyntheticMesh",
     "hand",
@@ -53,6 +54,8 @@ __all__ = [
     "table",
 ]
 
+#: Face count of a shape when none is asked for (``multinmf generate`` too).
+DEFAULT_FACES = 3000
 # Raw (pre-decimation) face count as a multiple of the requested count.
 _OVERSAMPLE = 3.0
 # Smallest accepted request; below this the decimated parts get too coarse
@@ -255,12 +258,12 @@ def _hand_spec() -> Spec:
     return Spec("hand", (palm, *parts), blend=0.06, feature=0.03)
 
 
-def starfish(n_faces: int = 3000, n_limbs: int = 5, seed: int | None = None) -> SyntheticMesh:
+def starfish(n_faces: int = DEFAULT_FACES, n_limbs: int = 5, seed: int | None = None) -> SyntheticMesh:
     """An octopus / starfish: a flattened body with limbs radiating outwards.
 
     Parameters
     ----------
-    n_faces : int, default 3000
+    n_faces : int, default DEFAULT_FACES
         Requested number of faces (at least 300); the result is within 2 %.
     n_limbs : int, default 5
         Number of limbs, 1 to 8.
@@ -281,12 +284,12 @@ def starfish(n_faces: int = 3000, n_limbs: int = 5, seed: int | None = None) -> 
     return _build(_starfish_spec(int(n_limbs), seed), n_faces)
 
 
-def table(n_faces: int = 3000) -> SyntheticMesh:
+def table(n_faces: int = DEFAULT_FACES) -> SyntheticMesh:
     """A table: a thin rounded top on four tapered legs.
 
     Parameters
     ----------
-    n_faces : int, default 3000
+    n_faces : int, default DEFAULT_FACES
         Requested number of faces (at least 300); the result is within 2 %.
 
     Returns
@@ -299,12 +302,12 @@ def table(n_faces: int = 3000) -> SyntheticMesh:
     return _build(_table_spec(), n_faces)
 
 
-def hand(n_faces: int = 3000) -> SyntheticMesh:
+def hand(n_faces: int = DEFAULT_FACES) -> SyntheticMesh:
     """A hand: a flat rounded palm with four fanned fingers and a thumb.
 
     Parameters
     ----------
-    n_faces : int, default 3000
+    n_faces : int, default DEFAULT_FACES
         Requested number of faces (at least 300); the result is within 2 %.
 
     Returns
@@ -326,7 +329,7 @@ SHAPES: dict[str, Callable[..., SyntheticMesh]] = {
 }
 
 
-def make(name: str, n_faces: int = 3000) -> SyntheticMesh:
+def make(name: str, n_faces: int = DEFAULT_FACES) -> SyntheticMesh:
     """Generate the synthetic shape called ``name``.
 
     Parameters
@@ -334,7 +337,7 @@ def make(name: str, n_faces: int = 3000) -> SyntheticMesh:
     name : str
         One of the keys of :data:`SHAPES` (``"starfish"``, ``"table"``,
         ``"hand"``).
-    n_faces : int, default 3000
+    n_faces : int, default DEFAULT_FACES
         Requested number of faces; the result is within 2 %.
 
     Returns
