@@ -27,6 +27,9 @@ AFFINITIES = (*KERNELS, "adaptive")
 #: Automatic Gaussian width as a fraction of the mean finite distance.
 SIGMA_FRACTION = 0.5
 _BLOCK_ROWS_BYTES = 64 << 20
+#: What a refusal by :func:`check_memory` suggests, for the whole mesh and for a proxy.
+FULL_RESOLUTION_ADVICE = "raise --max-memory or use the multiresolution method (--resolution multires)"
+PROXY_ADVICE = "raise --max-memory or lower --proxy-faces"
 #: Default memory budget (the pipeline's ``max_memory``).
 DEFAULT_MAX_MEMORY = "4GiB"
 
@@ -166,16 +169,17 @@ class AffinityProblem:
     kind: str = "gaussian"
 
 
-def check_memory(n_faces: int, max_memory: int | str = DEFAULT_MAX_MEMORY, copies: int = 1) -> None:
-    """Refuse the full-resolution method when its estimated memory exceeds the budget
-    (``copies``: dense affinities kept at once, 2 for ``affinity="adaptive"``)."""
+def check_memory(n_faces: int, max_memory: int | str = DEFAULT_MAX_MEMORY, copies: int = 1,
+                 advice: str = FULL_RESOLUTION_ADVICE) -> None:
+    """Refuse the dense method on ``n_faces`` faces when its estimated memory exceeds the budget
+    (``copies``: dense affinities kept at once, 2 for ``affinity="adaptive"``; ``advice``: what
+    the message suggests, e.g. :data:`PROXY_ADVICE` when the faces are a proxy's)."""
     budget = parse_bytes(max_memory)
     needed = full_distance_bytes(n_faces) + (copies - 1) * 4 * n_faces**2  # float32 copies
     if needed > budget:
         raise MemoryBudgetError(
-            f"{n_faces} faces need about {format_bytes(needed)} at full resolution "
-            f"(dense {n_faces}x{n_faces} float32 affinity), over the {format_bytes(budget)} budget; "
-            f"raise --max-memory or use the multiresolution method (--resolution multires)"
+            f"{n_faces} faces need about {format_bytes(needed)} for the dense method "
+            f"({n_faces}x{n_faces} float32 affinity), over the {format_bytes(budget)} budget; {advice}"
         )
 
 
@@ -224,18 +228,19 @@ def prepare_affinities(
     area_weighted: bool = False,
     max_memory: int | str = DEFAULT_MAX_MEMORY,
     progress: bool = False,
+    advice: str = FULL_RESOLUTION_ADVICE,
 ) -> list[AffinityProblem]:
     """The affinity problems of ``mesh``: one per kind, two (:data:`ADAPTIVE`) for ``"adaptive"``.
 
     The kinds share the dual graph and the all-pairs distances, which are computed once. The
     parameters are those of :func:`prepare_affinity`; the memory budget counts one dense (m, m)
-    matrix per kind.
+    matrix per kind, and ``advice`` is what its refusal suggests (see :func:`check_memory`).
     """
     check_unit_interval("delta", delta)
     check_non_negative("eta", eta)
     check_choice("affinity", affinity, AFFINITIES)
     kinds = ADAPTIVE if affinity == "adaptive" else (affinity,)
-    check_memory(mesh.n_faces, max_memory, copies=len(kinds))
+    check_memory(mesh.n_faces, max_memory, copies=len(kinds), advice=advice)
     timer = Timer()
     with timer.stage("graph"):
         graph = dual_graph(mesh)

@@ -22,7 +22,7 @@ from typing import Any, Callable, Sequence
 import numpy as np
 from sklearn.base import BaseEstimator
 
-from .affinity import AffinityProblem, prepare_affinities
+from .affinity import PROXY_ADVICE, AffinityProblem, prepare_affinities
 from .errors import ParameterError
 from .factorize import AUTO_K, Factorization, best_factorization, check_k, resolve_k
 from .formats import as_mesh
@@ -80,7 +80,7 @@ class SegmentationSolver:
 
     def __init__(self, mesh: Any, F: Any = None, *, map_patches: Callable = map, **params: Any) -> None:
         self.params = make_params(params)
-        self.mesh = as_mesh(mesh, F)
+        self.mesh = as_mesh(mesh, F).normalized  # extreme scales: an exact power-of-two copy; labels carry over
         self.map_patches = map_patches
         self._timer = Timer()
         self.graph = self.proxy = None
@@ -94,8 +94,9 @@ class SegmentationSolver:
     @cached_property
     def problems(self) -> list[AffinityProblem]:
         """The candidate affinity problems of the mesh (of its proxy at ``multires``)."""
-        target = self.mesh if self.proxy is None else self.proxy.mesh
-        return prepare_affinities(target, **self.params.affinity_options())
+        if self.proxy is None:
+            return prepare_affinities(self.mesh, **self.params.affinity_options())
+        return prepare_affinities(self.proxy.mesh, **self.params.affinity_options(), advice=PROXY_ADVICE)
 
     def check_k(self, n_segments: Any) -> int | str:
         """Validate a number of segments against the mesh (and the proxy); ``"auto"`` passes."""

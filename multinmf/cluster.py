@@ -6,7 +6,11 @@ Everything here imports ``distributed`` lazily, so the rest of multinmf works wi
 
 from __future__ import annotations
 
-from typing import Any, Callable
+import contextlib
+import logging
+import os
+import signal
+from typing import Any, Callable, Iterator
 
 from .errors import MultinmfError
 
@@ -28,14 +32,19 @@ def dashboard_message(cluster) -> str:
     return f"dashboard: {cluster.dashboard_link}"
 
 
-def connect_scheduler(address: str, security, log: Callable[[str], None]):
-    """A ``distributed.Client`` of the scheduler at ``address``; one-line error if unreachable."""
+#: Seconds to wait for a scheduler before giving up (``--connect-timeout``).
+CONNECT_TIMEOUT = 5.0
+
+
+def connect_scheduler(address: str, security, log: Callable[[str], None], timeout: float = CONNECT_TIMEOUT):
+    """A ``distributed.Client`` of the scheduler at ``address``; one-line error if it does not
+    answer within ``timeout`` seconds."""
     try:
         from distributed import Client
     except ImportError:
         raise MultinmfError("--scheduler needs Dask: pip install 'dask[distributed]'") from None
     try:
-        client = Client(address, security=security) if security else Client(address)
+        client = Client(address, security=security, timeout=timeout)
     except (OSError, TimeoutError, ValueError) as err:
         raise MultinmfError(f"{address}: cannot connect to the Dask scheduler ({err})") from None
     workers = client.nthreads()  # worker address -> threads
@@ -73,3 +82,52 @@ def _solve_chunk(function: Callable, problems: list) -> list:
 
     with threadpool_limits(limits=1):  # one thread per worker, as for batch tasks
         return [function(problem) for problem in problems]
+
+
+def _dask_loggers() -> list[logging.Logger]:
+    """The ``distributed`` logger and those below it that exist in this process."""
+    names = [name for name in logging.root.manager.loggerDict if name.startswith("distributed.")]
+    return [logging.getLogger(name) for name in ("distributed", *names)]
+
+
+def _silence(loggers: list[logging.Logger]) -> None:
+    for logger in loggers:
+        logger.setLevel(logging.CRITICAL)
+
+
+@contextlib.contextmanager
+def dask_quiet(quiet: bool) -> Iterator[None]:
+    """Under ``quiet``, no Dask chatter on stderr (a Ctrl-C or a cluster's shutdown prints
+    warnings and errors that say nothing about the meshes; their failures are reported apart).
+
+    The ``distributed`` loggers of this process report nothing, and the processes started
+    meanwhile (the local cluster's workers, multiprocessing's resource tracker, which warns of
+    the semaphores of workers killed mid-task) ignore Python warnings. Everything is restored
+    on exit.
+    """
+    if not quiet:
+        yield
+        return
+    loggers = _dask_loggers()
+    levels = [logger.level for logger in loggers]
+    warnings_option = os.environ.get("PYTHONWARNINGS")
+    _silence(loggers)
+    os.environ["PYTHONWARNINGS"] = "ignore"
+    try:
+        yield
+    finally:
+        for logger, level in zip(loggers, levels):
+            logger.setLevel(level)
+        if warnings_option is None:
+            del os.environ["PYTHONWARNINGS"]
+        else:
+            os.environ["PYTHONWARNINGS"] = warnings_option
+
+
+def calm_local_worker(quiet: bool) -> None:
+    """Run in every worker of the local cluster: Ctrl-C is left to the client, which shuts the
+    cluster down (a worker interrupted itself prints tracebacks), and under ``quiet`` its Dask
+    loggers report nothing."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    if quiet:
+        _silence(_dask_loggers())

@@ -16,11 +16,11 @@ import json
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Sequence
+from typing import Any, Callable, Iterable, Sequence
 
 import numpy as np
 
-from .errors import MultinmfError, ParameterError
+from .errors import MultinmfError, ParameterError, failure_message
 from .fileio import atomic_open
 from .formats import load_mesh
 from .formats.seg import read_seg
@@ -121,15 +121,15 @@ def evaluate_model(model: Model, run: SegmentFn) -> dict[str, Any]:
     humans = [read_seg(path) for path in model.seg_paths]
     if not humans:
         raise MultinmfError(f"{model.mesh_path}: no human segmentations found")
+    truths = [_source_labels(mesh, human, path) for human, path in zip(humans, model.seg_paths)]  # before the run
     counts = [len(np.unique(h)) for h in humans]
     start = time.perf_counter()
     results = run(mesh, sorted(set(counts)))
     seconds = time.perf_counter() - start
     scores = []
-    for human, path, count in zip(humans, model.seg_paths, counts):
+    for truth, path, count in zip(truths, model.seg_paths, counts):
         labels = results[count] if count in results else next(iter(results.values()))
-        scores.append(compare(mesh.vertices, mesh.faces, _source_labels(mesh, labels, path),
-                              _source_labels(mesh, human, path)))
+        scores.append(compare(mesh.vertices, mesh.faces, _source_labels(mesh, labels, path), truth))
     return {"id": model.id, "category": model.category, "faces": mesh.n_source_faces,
             "k": ",".join(str(k) for k in results), "human_k": f"{min(counts)}-{max(counts)}",
             **mean_scores(scores), "seconds": seconds}
@@ -146,6 +146,34 @@ def segmenter(k_mode: str, **params: Any) -> SegmentFn:
         return {k: r.labels for k, r in zip(ks, segment_many(mesh, None, ks, **params))}
 
     return run
+
+
+def evaluate_models(models: Iterable[Model], run: SegmentFn, cache_dir: Path
+                    ) -> tuple[list[dict[str, Any]], dict[str, dict[str, float | None]]]:
+    """Every model's row (:func:`evaluate_model`) and the human scores of those that succeeded.
+
+    A model that fails in any way (its mesh or a human segmentation cannot be read or does not
+    match, the segmentation or the human scores fail) gets a row with ``id``, ``category`` and
+    ``error`` (one line naming the file) instead of scores; the others are still evaluated.
+
+    Parameters
+    ----------
+    models : iterable of Model
+    run : callable
+        As for :func:`evaluate_model`.
+    cache_dir : Path
+        Where the human scores are cached (:func:`human_table`).
+    """
+    rows, human = [], {}
+    for model in models:
+        try:
+            row = evaluate_model(model, run)
+            human[model.id] = human_table([model], cache_dir)[model.id]
+        except Exception as err:  # one bad model must never stop the benchmark
+            message = " ".join(failure_message(str(model.mesh_path), err).split())  # one line, no tabs
+            row = {"id": model.id, "category": model.category, "error": message}
+        rows.append(row)
+    return rows, human
 
 
 def human_table(models: list[Model], cache_dir: Path) -> dict[str, dict[str, float | None]]:

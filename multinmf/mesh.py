@@ -15,6 +15,12 @@ from typing import Any
 import numpy as np
 
 from .errors import MeshError
+from .validation import parse_bytes
+
+#: Meshes whose bounding box is wider than ``2**SAFE_SCALE_EXPONENT`` or narrower than
+#: ``2**-SAFE_SCALE_EXPONENT`` are segmented rescaled (:attr:`Mesh.normalized`): products of four
+#: lengths (squared areas, say) then stay far from float64's overflow and underflow.
+SAFE_SCALE_EXPONENT = 64
 
 #: Peak memory per face of segmenting a large mesh at the default (multiresolution) settings,
 #: measured for loading, decimation, the dual graph and the k-d tree; the default face limit
@@ -29,7 +35,7 @@ class Mesh:
     Parameters
     ----------
     vertices : (n, 3) float64 array
-        Vertex positions (any length unit; results are scale invariant).
+        Vertex positions (any length unit, any finite scale: see :attr:`normalized`).
     faces : (m, 3) int64 array
         Triangles as vertex indices.
     face_origin : (m,) int64 array
@@ -77,6 +83,26 @@ class Mesh:
         """(m, 3) float64 triangle centroids."""
         a, b, c = self._face_corners
         return (a + b + c) / 3.0
+
+    @property
+    def normalized(self) -> Mesh:
+        """This mesh at a scale where float64 arithmetic on it neither overflows nor underflows.
+
+        A mesh whose bounding box lies outside ``2**±SAFE_SCALE_EXPONENT`` is scaled by the exact
+        power of two :func:`scale_exponent` that makes it 1 to 2 wide; any other mesh is returned
+        itself. Scaling by a power of two is exact, so areas, normals, angles and every comparison
+        come out as for the mesh itself; faces, ``face_origin`` and the name are shared.
+        """
+        return self if self._rescaled is None else self._rescaled
+
+    @cached_property
+    def _rescaled(self) -> Mesh | None:
+        """The rescaled copy behind :attr:`normalized`, None when none is needed (never ``self``: no
+        reference cycle keeps a mesh alive)."""
+        exponent = scale_exponent(self.vertices)
+        if exponent == 0:
+            return None
+        return Mesh(np.ldexp(self.vertices, exponent), self.faces, self.face_origin, self.n_source_faces, self.name)
 
     @cached_property
     def welded_faces(self) -> np.ndarray:
@@ -150,15 +176,54 @@ def from_arrays(vertices: Any, faces: Any, name: str = "<array>") -> Mesh:
     if len(F) == 0:
         raise MeshError(f"{name}: the mesh has no faces")
     if not np.issubdtype(F.dtype, np.integer):
-        if not np.issubdtype(F.dtype, np.floating) or np.any(F != np.round(F)):
+        if not np.issubdtype(F.dtype, np.floating) or np.any(non_integer(F)):
             raise MeshError(f"{name}: face indices must be integers")
     V = V.astype(np.float64, copy=False)
     F = F.astype(np.int64, copy=False)
     check_vertices_and_indices(V, F, name)
     mesh = Mesh(V, F, np.arange(len(F), dtype=np.int64), len(F), name)
-    if not np.any(mesh.face_areas > 0):
-        raise MeshError(f"{name}: all {len(F)} faces are degenerate (zero area)")
+    check_not_degenerate(mesh)
     return mesh
+
+
+def scale_exponent(vertices: np.ndarray) -> int:
+    """The power of two that rescales ``vertices`` when their scale is unsafe, else 0.
+
+    Parameters
+    ----------
+    vertices : (n, 3) float64 array
+        Finite coordinates.
+
+    Returns
+    -------
+    int
+        0 when the bounding box's widest side lies within ``2**±SAFE_SCALE_EXPONENT`` (or is 0);
+        otherwise ``e`` such that ``np.ldexp(vertices, e)`` has a widest side in [1, 2).
+    """
+    if len(vertices) == 0:
+        return 0
+    columns = vertices.T  # one strided pass per axis is several times faster than axis=0 reductions
+    half_extent = max(float(x.max()) / 2 - float(x.min()) / 2 for x in columns)  # halves: no overflow
+    if half_extent == 0 or abs(np.log2(half_extent) + 1) <= SAFE_SCALE_EXPONENT:
+        return 0
+    return -int(np.frexp(half_extent)[1])
+
+
+def non_integer(indices: np.ndarray) -> np.ndarray:
+    """Bool mask of the vertex indices stored as floats that are not integers an int64 holds
+    (such an index is refused, never truncated)."""
+    return ~np.isfinite(indices) | (indices != np.round(indices)) | (np.abs(indices) > 2.0**62)
+
+
+def check_not_degenerate(mesh: Mesh) -> None:
+    """Refuse a mesh whose faces all have zero area, measured at a safe scale (:attr:`Mesh.normalized`).
+
+    Raises
+    ------
+    MeshError
+    """
+    if not np.any(mesh.normalized.face_areas > 0):
+        raise MeshError(f"{mesh.name}: all {mesh.n_source_faces} faces are degenerate (zero area)")
 
 
 def check_vertices_and_indices(V: np.ndarray, F: np.ndarray, name: str,
@@ -199,3 +264,24 @@ def _bad_index(face: np.ndarray, n_vertices: int) -> int:
 def default_max_faces(max_memory_bytes: int) -> int:
     """Largest face count loaded under a memory budget: ``max_memory_bytes // BYTES_PER_FACE``."""
     return max(1, int(max_memory_bytes) // BYTES_PER_FACE)
+
+
+def face_limit(max_memory: int | str, max_faces: int | None = None) -> int:
+    """The most faces a run loads: ``max_faces`` when given, else what ``max_memory`` allows.
+
+    One rule for every command: ``segment`` and ``batch`` (per mesh) load with this limit, so a
+    budget refuses the same meshes whichever command reads them.
+
+    Parameters
+    ----------
+    max_memory : int or str
+        The memory budget (``--max-memory``), e.g. ``"4GiB"``.
+    max_faces : int, optional
+        An explicit limit (``--max-faces``); it takes precedence over the budget.
+
+    Raises
+    ------
+    ParameterError
+        ``max_memory`` is not a memory size.
+    """
+    return max_faces if max_faces is not None else default_max_faces(parse_bytes(max_memory))

@@ -11,6 +11,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import re
 import sys
 import time
 from dataclasses import dataclass
@@ -20,28 +21,62 @@ from typing import Any
 import numpy as np
 
 from .colors import label_colors
-from .fileio import atomic_open
+from .fileio import atomic_open, check_output_directory, make_directory, remove_on_commit, staged_outputs
 from .formats import seg
-from .formats.ply import write_labelled_ply, write_ply
+from .formats.ply import write_labelled_ply, write_ply, written_by_multinmf
 from .mesh import Mesh
 
 
+def part_name(stem: str, label: int, width: int = 2) -> str:
+    """File name of one segment's mesh: ``<stem>_segNN.ply`` (``NN``: ``label`` in ``width`` digits)."""
+    return f"{stem}_seg{label:0{width}d}.ply"
+
+
+def part_names(stem: str) -> re.Pattern[str]:
+    """The names :func:`part_name` gives for ``stem``, whatever the label and width."""
+    return re.compile(re.escape(stem) + r"_seg[0-9]+\.ply")
+
+
 def write_segment_meshes(directory: str | os.PathLike, mesh: Mesh, labels: np.ndarray, stem: str) -> list[Path]:
-    """One PLY per segment, ``DIR/<stem>_segNN.ply``, each with only its own vertices."""
+    """One PLY per segment, ``DIR/<stem>_segNN.ply``, each with only its own vertices.
+
+    The parts appear together (with the other outputs of an enclosing
+    :func:`multinmf.fileio.staged_outputs` block). Parts of an earlier run with the same stem
+    (``<stem>_segNN.ply`` written by multinmf) are removed once the new ones are in place, so the
+    directory holds exactly this segmentation's parts. A directory created here is removed again
+    if writing fails or is interrupted.
+    """
     directory = Path(directory)
-    directory.mkdir(parents=True, exist_ok=True)
     triangle_labels = np.asarray(labels, dtype=np.int64)[mesh.face_origin]
     colors = label_colors(int(triangle_labels.max()) + 1)
     width = max(2, len(str(int(triangle_labels.max()))))
     written = []
-    for label in np.unique(triangle_labels):
-        faces = mesh.faces[triangle_labels == label]
-        used, local = np.unique(faces, return_inverse=True)
-        path = directory / f"{stem}_seg{label:0{width}d}.ply"
-        write_ply(path, mesh.vertices[used], local.reshape(-1, 3),
-                  np.broadcast_to(colors[label], (len(faces), 3)), np.full(len(faces), label))
-        written.append(path)
+    with staged_outputs():
+        make_directory(directory)
+        for label in np.unique(triangle_labels):
+            faces = mesh.faces[triangle_labels == label]
+            used, local = np.unique(faces, return_inverse=True)
+            path = directory / part_name(stem, int(label), width)
+            write_ply(path, mesh.vertices[used], local.reshape(-1, 3),
+                      np.broadcast_to(colors[label], (len(faces), 3)), np.full(len(faces), label))
+            written.append(path)
+        remove_on_commit(_earlier_parts(directory, stem, written))
     return written
+
+
+def _earlier_parts(directory: Path, stem: str, written: list[Path]) -> list[Path]:
+    """Files of ``directory`` named as parts of ``stem``, written by multinmf, and not in ``written``."""
+    names, keep = part_names(stem), set(written)
+    return [path for path in directory.iterdir()
+            if names.fullmatch(path.name) and path not in keep and written_by_multinmf(path)]
+
+
+def check_split_dir(outputs: OutputSet, protected: list[str | os.PathLike]) -> None:
+    """Refuse, before any work, a ``split_dir`` whose parts could not be written or could replace
+    one of the ``protected`` files (the input, every output; see
+    :func:`multinmf.fileio.check_output_directory`)."""
+    stem = Path(outputs.ply).stem
+    check_output_directory(outputs.split_dir, part_names(stem), part_name(stem, 0), protected)
 
 
 def write_json(path: str | os.PathLike, data: dict[str, Any]) -> None:

@@ -10,6 +10,7 @@ from __future__ import annotations
 import math
 import numbers
 import re
+from decimal import Decimal
 from typing import Any, Sequence
 
 from .errors import ParameterError
@@ -17,8 +18,15 @@ from .errors import ParameterError
 #: Seeds are 32-bit: numpy's and scikit-learn's random states take no more.
 MAX_SEED = 2**32 - 1
 
-_UNITS = {"": 1, "b": 1, "k": 1 << 10, "kb": 1000, "kib": 1 << 10, "m": 1 << 20, "mb": 1000**2,
-          "mib": 1 << 20, "g": 1 << 30, "gb": 1000**3, "gib": 1 << 30, "t": 1 << 40, "tib": 1 << 40}
+#: Memory-size units (case-insensitive): kB ... TB are powers of 1000; KiB ... TiB and the bare
+#: letters k ... t are powers of 1024.
+_UNITS = {"": 1, "b": 1,
+          **{f"{p}b": 1000**n for n, p in enumerate("kmgt", 1)},
+          **{f"{p}ib": 1024**n for n, p in enumerate("kmgt", 1)},
+          **{p: 1024**n for n, p in enumerate("kmgt", 1)}}
+
+#: The largest memory size accepted (1 EiB); anything above is a typo, not a budget.
+MAX_MEMORY_BYTES = 1 << 60
 
 
 def is_real(value: Any) -> bool:
@@ -67,18 +75,30 @@ def check_integer(name: str, value: Any, low: int, high: int | None = None) -> i
 
 
 def parse_bytes(size: int | str) -> int:
-    """Bytes of a memory size such as ``4GiB``, ``512MiB``, ``800KiB`` or a plain byte count."""
+    """Bytes of a memory size such as ``4GiB``, ``4GB``, ``512MiB``, ``800kB`` or a plain byte count.
+
+    Units are those of ``_UNITS`` (kB ... TB decimal, KiB ... TiB binary); the size must lie in
+    [1 byte, 1 EiB].
+    """
     if isinstance(size, numbers.Integral) and not isinstance(size, bool):
         value = int(size)
     else:
         match = re.fullmatch(r"\s*([0-9]*\.?[0-9]+)\s*([a-zA-Z]*)\s*", str(size))
         unit = match.group(2).lower() if match else None
         if match is None or unit not in _UNITS:
-            raise ParameterError(f"cannot read memory size {size!r} (use e.g. 4GiB, 512MiB)")
-        value = int(float(match.group(1)) * _UNITS[unit])
+            raise ParameterError(f"cannot read memory size {_shown(size)} (use e.g. 4GiB, 4GB, 512MiB)")
+        value = int(Decimal(match.group(1)) * _UNITS[unit])  # exact, whatever the number of digits
     if value <= 0:
-        raise ParameterError(f"memory size must be positive, got {size!r}")
+        raise ParameterError(f"memory size must be positive, got {_shown(size)}")
+    if value > MAX_MEMORY_BYTES:
+        raise ParameterError(f"memory size {_shown(size)} is more than 1 EiB")
     return value
+
+
+def _shown(value: Any, limit: int = 40) -> str:
+    """``repr(value)``, shortened to about ``limit`` characters for messages."""
+    text = repr(value)
+    return text if len(text) <= limit else f"{text[:limit - 5]}...{text[-2:]}"
 
 
 def format_bytes(n: float) -> str:

@@ -6,6 +6,7 @@ import argparse
 from pathlib import Path
 from typing import Any
 
+from ..mesh import BYTES_PER_FACE
 from .options import (add_pipeline_options, add_scheduler_arguments, cluster_security, k_values, pipeline_params,
                       positive_int)
 
@@ -23,6 +24,9 @@ def add_parser(commands: Any) -> argparse.ArgumentParser:
                        help="number of segments, a list such as 4,6,8 (one output set per k), or auto")
     batch.add_argument("--workers", type=positive_int, metavar="N",
                        help="worker processes of the local cluster (default: the CPU count)")
+    batch.add_argument("--max-faces", type=positive_int, metavar="N",
+                       help="refuse meshes with more faces, as segment does (default: --max-memory / "
+                            f"{BYTES_PER_FACE} bytes); each refused mesh is a failed one")
     add_scheduler_arguments(batch, "use an existing Dask scheduler, e.g. tcp://host:8786 or tls://host:8786")
     add_pipeline_options(batch)
     return batch
@@ -38,4 +42,5 @@ def run(args: argparse.Namespace) -> int:
     del params["progress"]  # the batch shows one bar over the meshes
     security = cluster_security(args)
     return run_batch(args.inputs, args.out, args.k, params, workers=args.workers, scheduler=args.scheduler,
-                     security=security, quiet=args.quiet)
+                     security=security, quiet=args.quiet, max_faces=args.max_faces,
+                     connect_timeout=args.connect_timeout)

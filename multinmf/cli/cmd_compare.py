@@ -19,11 +19,14 @@ def add_parser(commands: Any) -> argparse.ArgumentParser:
 
 
 def run(args: argparse.Namespace) -> int:
+    from ..fileio import check_output_paths
     from ..formats import load_mesh
     from ..formats.seg import read_seg
     from ..metrics import compare
     from ..outputs import write_json
 
+    if args.json not in (None, "-"):
+        check_output_paths([args.json], args.mesh)
     mesh = load_mesh(args.mesh)
     labels_a, labels_b = read_seg(args.seg_a), read_seg(args.seg_b)
     for path, labels in ((args.seg_a, labels_a), (args.seg_b, labels_b)):

@@ -8,7 +8,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from ..errors import MultinmfError
+from ..errors import ParameterError
 from ..params import DEFAULTS
 from .options import add_pipeline_options, flag_of, pipeline_params
 
@@ -36,27 +36,39 @@ def title(k_mode: str, params: dict[str, Any]) -> str:
     return ", ".join([main, *others])
 
 
+def _prepare_out(out: Path, tables: list[Path]) -> None:
+    """Create the results folder and check that its ``tables`` can be written, or refuse in one
+    line (exit 2) before any model is run."""
+    from ..fileio import check_output_paths
+
+    if out.exists() and not out.is_dir():
+        raise ParameterError(f"{out}: --out exists and is not a directory")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise ParameterError(f"{out}: cannot create the results folder ({err.strerror or err})") from None
+    check_output_paths(tables)
+
+
 def run(args: argparse.Namespace) -> int:
+    """Run ``multinmf evaluate``: 0 when every model was scored, 1 when any failed (the tables
+    are written in both cases, the failed models listed with their error)."""
     from tqdm.auto import tqdm
 
-    from ..evaluate import discover, evaluate_model, human_table, segmenter, summarise, write_per_model
+    from ..evaluate import discover, evaluate_models, segmenter, summarise, write_per_model
     from ..fileio import atomic_open
 
     models = discover(args.psb, None if args.models is None else args.models.split(","))
-    args.out.mkdir(parents=True, exist_ok=True)
     params = pipeline_params(args)
+    per_model, summary_md = args.out / "per_model.tsv", args.out / "summary.md"
+    _prepare_out(args.out, [per_model, summary_md])
     run_model = segmenter(args.k, **{**params, "progress": False})
-    rows = []
-    for model in tqdm(models, desc="models", unit="model", disable=args.quiet, file=sys.stderr):
-        try:
-            rows.append(evaluate_model(model, run_model))
-        except (MultinmfError, ValueError) as err:
-            rows.append({"id": model.id, "category": model.category, "error": str(err).replace("\t", " ")})
     cache = Path(os.environ.get("MULTINMF_CACHE", Path.home() / ".cache" / "multinmf"))
-    human = human_table(models, cache)
+    progress = tqdm(models, desc="models", unit="model", disable=args.quiet, file=sys.stderr)
+    rows, human = evaluate_models(progress, run_model, cache)
     summary = summarise(rows, human, title(args.k, params), chosen_k=args.k == "auto")
-    write_per_model(args.out / "per_model.tsv", rows)
-    with atomic_open(args.out / "summary.md") as handle:
+    write_per_model(per_model, rows)
+    with atomic_open(summary_md) as handle:
         handle.write(summary)
     print(summary)
     return 0 if all("error" not in r for r in rows) else 1

@@ -23,9 +23,11 @@ def add_parser(commands: Any) -> argparse.ArgumentParser:
 
 def run(args: argparse.Namespace) -> int:
     from ..datasets import make
+    from ..fileio import check_output_paths
     from ..formats.off import write_off
     from ..formats.seg import write_seg
 
+    check_output_paths([path for path in (args.output, args.seg) if path is not None])
     shape = make(args.shape, n_faces=args.faces)
     write_off(args.output, shape.vertices, shape.faces)
     if args.seg is not None:

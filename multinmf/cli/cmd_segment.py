@@ -42,12 +42,14 @@ def _output_sets(args: argparse.Namespace) -> list[OutputSet]:
 
 
 def _check_outputs(args: argparse.Namespace, output_sets: list[OutputSet]) -> None:
-    from ..fileio import check_output_directory, check_output_paths
+    from ..fileio import check_output_paths
+    from ..outputs import check_split_dir
 
-    check_output_paths([path for outputs in output_sets for path in outputs.files()], args.input)
+    files = [path for outputs in output_sets for path in outputs.files()]
+    check_output_paths(files, args.input)
     for outputs in output_sets:
         if outputs.split_dir is not None:
-            check_output_directory(outputs.split_dir)
+            check_split_dir(outputs, [args.input, *files])
 
 
 def run(args: argparse.Namespace) -> int:
@@ -58,10 +60,9 @@ def run(args: argparse.Namespace) -> int:
     from ..cluster import ClusterMap, connect_scheduler
     from ..fileio import staged_outputs
     from ..formats import declared_face_count, load_mesh
-    from ..mesh import default_max_faces
+    from ..mesh import face_limit
     from ..outputs import write_outputs
     from ..params import make_params
-    from ..validation import parse_bytes
 
     output_sets = _output_sets(args)
     _check_outputs(args, output_sets)
@@ -74,7 +75,7 @@ def run(args: argparse.Namespace) -> int:
         if args.scheduler is not None and args.resolution == "full":
             raise ParameterError("--scheduler runs the multires refinement's patches; "
                                  "--resolution full has none")
-        max_faces = args.max_faces or default_max_faces(parse_bytes(args.max_memory))
+        max_faces = face_limit(args.max_memory, args.max_faces)
         if args.resolution == "full":  # the dense matrix is the binding limit: refuse from the header
             declared = declared_face_count(args.input)
             if declared is not None:
@@ -85,7 +86,7 @@ def run(args: argparse.Namespace) -> int:
         log(f"{args.input}: {mesh.n_source_faces} faces ({mesh.n_faces} triangles)")
         map_patches = map
         if args.scheduler is not None:
-            client = connect_scheduler(args.scheduler, security, log)
+            client = connect_scheduler(args.scheduler, security, log, args.connect_timeout)
             map_patches = ClusterMap(client)
         with threadpool_limits(limits=args.threads):
             results = api.segment_many(mesh, None, args.k, map_patches=map_patches, **params)

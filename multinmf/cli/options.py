@@ -12,10 +12,11 @@ import argparse
 from pathlib import Path
 from typing import Any, Callable
 
+from ..cluster import CONNECT_TIMEOUT
 from ..errors import ParameterError
 from ..factorize import AUTO_K
 from ..params import DEFAULTS, Spec, specs
-from ..validation import check_integer
+from ..validation import check_integer, check_positive
 
 #: ``Params`` fields that have no flag of their own (``progress`` is ``--quiet``).
 _NO_FLAG = ("progress",)
@@ -101,9 +102,20 @@ def positive_int(text: str) -> int:
         raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
 
 
+def positive_seconds(text: str) -> float:
+    """argparse ``type=`` for durations: a finite number of seconds > 0."""
+    try:
+        return check_positive("value", float(text))
+    except (ValueError, ParameterError):
+        raise argparse.ArgumentTypeError(f"expected a positive number of seconds, got {text!r}") from None
+
+
 def add_scheduler_arguments(parser: argparse.ArgumentParser, help_text: str) -> None:
-    """``--scheduler`` and its TLS options (``batch`` and ``segment``)."""
+    """``--scheduler``, ``--connect-timeout`` and the TLS options (``batch`` and ``segment``)."""
     parser.add_argument("--scheduler", metavar="ADDRESS", help=help_text)
+    parser.add_argument("--connect-timeout", type=positive_seconds, default=CONNECT_TIMEOUT, metavar="SECONDS",
+                        help="give up when --scheduler does not answer within this time "
+                             f"(default {CONNECT_TIMEOUT:g})")
     parser.add_argument("--tls-ca-file", type=Path, metavar="FILE", help="CA certificate (PEM) for --scheduler")
     parser.add_argument("--tls-cert", type=Path, metavar="FILE", help="client certificate (PEM)")
     parser.add_argument("--tls-key", type=Path, metavar="FILE",

@@ -3,7 +3,9 @@
 OFF (:mod:`.off`), PLY (:mod:`.ply`) and OBJ (:mod:`.obj`) are read by multinmf's own readers;
 polygons are fan-triangulated and ``Mesh.face_origin`` maps each triangle back to its file face.
 STL, GLB and glTF go through trimesh (:mod:`.via_trimesh`). Header counts are checked against the
-file size and the face limit before a file is read into memory.
+file size and the face limit before the body is read; then only the declared elements are read,
+and more than 4 KiB after them is refused unread (:mod:`._extent`), so that memory follows the
+header, never the file size.
 """
 
 from __future__ import annotations
@@ -12,6 +14,8 @@ import numbers
 import os
 from pathlib import Path
 from typing import IO, Any
+
+import numpy as np
 
 from ..errors import MeshError
 from ..mesh import Mesh, from_arrays
@@ -33,7 +37,8 @@ NATIVE_EXTENSIONS = (".off", ".ply", ".obj")
 TRIMESH_EXTENSIONS = (".stl", ".glb", ".gltf")
 MESH_EXTENSIONS = NATIVE_EXTENSIONS + TRIMESH_EXTENSIONS
 
-#: Reader per suffix: ``(file bytes, path) -> (vertices, polygons)``; other suffixes go to trimesh.
+#: Reader per suffix: ``(head, handle, size, name) -> (vertices, polygons)`` (see :mod:`._polygons`);
+#: other suffixes go to trimesh.
 _READERS = {".off": off.read_off, ".ply": ply.read_ply, ".obj": obj.read_obj}
 #: Header counts per suffix: ``(head, handle, size, name) -> (vertices, faces, minimum size) or None``.
 _DECLARED_COUNTS = {".off": off.declared_counts, ".ply": ply.declared_counts, ".obj": obj.declared_counts,
@@ -99,23 +104,13 @@ def load_mesh(path: str | os.PathLike, max_faces: int | None = None) -> Mesh:
         with path.open("rb") as handle:
             size = os.fstat(handle.fileno()).st_size
             head = handle.read(MAX_HEADER_BYTES)
-            if size <= len(head) and not head.strip():
-                raise MeshError(f"{name}: the file is empty")
+            if not head.strip():
+                raise MeshError(f"{name}: the file is empty" if size <= len(head) else
+                                f"{name}: the file starts with {len(head)} blank bytes (not a mesh file)")
             _check_declared_counts(head, handle, suffix, size, name, max_faces)
-            handle.seek(0)
-            data = handle.read()
+            vertices, polygons = _read(head, handle, size, suffix, name)
     except OSError as err:
         raise MeshError(f"{name}: cannot read file ({err.strerror or err})") from None
-    if not data.strip():
-        raise MeshError(f"{name}: the file is empty")
-    reader = _READERS.get(suffix, via_trimesh.read_trimesh)
-    try:
-        vertices, polygons = reader(data, path)
-    except MeshError:
-        raise
-    except (ValueError, LookupError, TypeError, UnicodeDecodeError, OverflowError) as err:
-        raise MeshError(f"{name}: corrupt {suffix[1:].upper()} file ({err})") from None
-    del data
     if max_faces is not None:
         _check_face_limit(sum(len(block) for _, block in polygons), max_faces, name)
     mesh = from_polygons(vertices, polygons, name)
@@ -143,6 +138,17 @@ def declared_face_count(path: str | os.PathLike) -> int | None:
     except (OSError, MeshError, ValueError, LookupError, TypeError, OverflowError):
         return None
     return None if declared is None else int(declared[1])
+
+
+def _read(head: bytes, handle: IO[bytes], size: int, suffix: str, name: str) -> tuple[np.ndarray, list]:
+    """The reader's ``(vertices, polygons)``; a parser's own exception becomes a one-line MeshError."""
+    reader = _READERS.get(suffix, via_trimesh.read_trimesh)
+    try:
+        return reader(head, handle, size, name)
+    except MeshError:
+        raise
+    except (ValueError, LookupError, TypeError, UnicodeDecodeError, OverflowError) as err:
+        raise MeshError(f"{name}: corrupt {suffix[1:].upper()} file ({err})") from None
 
 
 def _check_face_limit(n_faces: int, max_faces: int, name: str) -> None:

@@ -1,7 +1,9 @@
 """What the mesh readers share: polygon blocks, their fan triangulation, numeric fast paths.
 
-A reader returns ``(vertices, polygons)``: (n, 3) float vertex positions and a list of
-``(first face index, (b, c) int block)`` pairs in file order, each block holding ``b``
+A reader takes ``(head, handle, size, name)`` (the first ``MAX_HEADER_BYTES`` of the file, the
+open binary file, its size in bytes, its name for messages), reads only what the header declares
+(see :mod:`._extent`), and returns ``(vertices, polygons)``: (n, 3) float vertex positions and a
+list of ``(first face index, (b, c) int block)`` pairs in file order, each block holding ``b``
 consecutive faces of ``c`` corners. :func:`from_polygons` turns them into a :class:`Mesh`.
 """
 
@@ -12,7 +14,7 @@ import warnings
 import numpy as np
 
 from ..errors import MeshError
-from ..mesh import Mesh, check_vertices_and_indices
+from ..mesh import Mesh, check_not_degenerate, check_vertices_and_indices, non_integer
 
 #: Bytes read from the start of a file for its header checks; a PLY header must end within them,
 #: and the text readers look for binary data in them.
@@ -43,21 +45,24 @@ def from_polygons(vertices: np.ndarray, polygons: list[tuple[int, np.ndarray]], 
         raise MeshError(f"{name}: the file has faces but no vertices")
     check_vertices_and_indices(V, F, name, face_origin)
     mesh = Mesh(V, F, face_origin, n_source, name)
-    if not np.any(mesh.face_areas > 0):
-        raise MeshError(f"{name}: all {n_source} faces are degenerate (zero area)")
+    check_not_degenerate(mesh)
     return mesh
 
 
-def group_polygons(counts: np.ndarray, rows: list) -> list[tuple[int, np.ndarray]]:
+def group_polygons(counts: np.ndarray, rows: list | np.ndarray) -> list[tuple[int, np.ndarray]]:
     """Split variable-length faces into consecutive blocks of equal size.
 
-    ``rows[i]`` holds the indices of face ``i``; returns ``(first face index, (b, c) block)``.
+    ``rows[i]`` holds the indices of face ``i`` (or ``rows`` is the flat int64 array of every face's
+    indices in turn); returns ``(first face index, (b, c) block)``.
     """
     if len(counts) == 0:
         return []
     breaks = np.flatnonzero(np.diff(counts)) + 1
     starts = np.concatenate([[0], breaks])
     ends = np.concatenate([breaks, [len(counts)]])
+    if isinstance(rows, np.ndarray):
+        bounds = np.concatenate([[0], np.cumsum(counts)])
+        return [(int(s), rows[bounds[s]:bounds[e]].reshape(e - s, counts[s])) for s, e in zip(starts, ends)]
     return [(int(s), np.array(rows[s:e], dtype=np.int64).reshape(e - s, counts[s]))
             for s, e in zip(starts, ends)]
 
@@ -87,6 +92,6 @@ def uniform_faces(values: np.ndarray, start: int, n_faces: int, extra: int = 0) 
     if np.any(table[:, 0] != c):
         return None
     indices = table[:, 1:c + 1]
-    if np.any(indices != np.round(indices)) or np.any(np.abs(indices) > 2**62):
+    if np.any(non_integer(indices)):
         return None
     return indices.astype(np.int64)

@@ -4,14 +4,14 @@ from __future__ import annotations
 
 import os
 import re
-from pathlib import Path
 from typing import IO
 
 import numpy as np
 
 from ..errors import MeshError
 from ..fileio import atomic_open
-from ._polygons import MAX_HEADER_BYTES, group_polygons, tokens_as_numbers, uniform_faces
+from ._extent import check_trailing, data_end
+from ._polygons import group_polygons, tokens_as_numbers, uniform_faces
 
 
 def _data_lines(text: str) -> list[str]:
@@ -59,23 +59,38 @@ def declared_counts(head: bytes, handle: IO[bytes], size: int, name: str) -> tup
     return n_vertices, n_faces, 6 * n_vertices + 8 * n_faces - 1
 
 
-def read_off(data: bytes, path: Path) -> tuple[np.ndarray, list]:
-    """Vertices and polygon blocks (see :mod:`._polygons`) of the bytes of an ASCII OFF file."""
-    name = str(path)
-    if data.lstrip()[:3].upper() == b"OFF" and b"BINARY" in data[:64].upper().split(b"\n", 1)[0]:
+def read_off(head: bytes, handle: IO[bytes], size: int, name: str) -> tuple[np.ndarray, list]:
+    """Vertices and polygon blocks (see :mod:`._polygons`) of an ASCII OFF file.
+
+    Only the declared vertex and face lines are read; after them only blank lines and comments
+    may follow (:func:`._extent.check_trailing`).
+    """
+    if head.lstrip()[:3].upper() == b"OFF" and b"BINARY" in head[:64].upper().split(b"\n", 1)[0]:
         raise MeshError(f"{name}: binary OFF is not supported; convert it to PLY")
-    if b"\0" in data[:MAX_HEADER_BYTES]:
+    if b"\0" in head:
         raise MeshError(f"{name}: not a text OFF file (it contains binary data)")
-    try:
-        text = data.decode("ascii")
-    except UnicodeDecodeError:
-        text = data.decode("utf-8", errors="replace")  # non-ASCII comments are harmless
+    header = _off_header(head.decode("ascii", errors="replace"))
+    if header is None:
+        _read_off_lines(_decode(head), name)  # raises, saying what is wrong with the header
+        raise MeshError(f"{name}: no OFF header in the first {len(head)} bytes")
+    _, n_vertices, n_faces, body = header
+    end = data_end(handle, body, n_vertices + n_faces, name, comment=b"#")
+    check_trailing(handle, end, size, name, f"{n_vertices} vertices and {n_faces} faces", comment=b"#")
+    handle.seek(0)
+    text = _decode(handle.read(end))
     header = _off_header(text)
     if header is not None and header[0].upper() == "OFF":
         fast = _read_off_fast(text, header, name)
         if fast is not None:
             return fast
     return _read_off_lines(text, name)
+
+
+def _decode(data: bytes) -> str:
+    try:
+        return data.decode("ascii")
+    except UnicodeDecodeError:
+        return data.decode("utf-8", errors="replace")  # non-ASCII comments are harmless
 
 
 def _read_off_fast(text: str, header: tuple[str, int, int, int], name: str) -> tuple[np.ndarray, list] | None:

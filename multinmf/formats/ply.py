@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import struct
 from dataclasses import dataclass
 from pathlib import Path
 from typing import IO
@@ -12,8 +13,12 @@ import numpy as np
 from ..colors import label_colors
 from ..errors import MeshError
 from ..fileio import atomic_open
-from ..mesh import Mesh
+from ..mesh import Mesh, non_integer
+from ._extent import CHUNK_BYTES, check_trailing, data_end
 from ._polygons import MAX_HEADER_BYTES, group_polygons, tokens_as_numbers, uniform_faces
+
+#: struct's byte order character per numpy byte order (``|`` for one-byte types).
+_STRUCT_ORDER = {"<": "<", ">": ">", "=": "=", "|": "<"}
 
 _PLY_TYPES = {
     "char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1",
@@ -112,10 +117,13 @@ def _min_record_bytes(element: _PlyElement, fmt: str) -> int:
     return total
 
 
-def read_ply(data: bytes, path: Path) -> tuple[np.ndarray, list]:
-    """Vertices and polygon blocks (see :mod:`._polygons`) of the bytes of an ASCII or binary PLY file."""
-    name = str(path)
-    fmt, elements, offset = _parse_ply_header(data, name)
+def read_ply(head: bytes, handle: IO[bytes], size: int, name: str) -> tuple[np.ndarray, list]:
+    """Vertices and polygon blocks (see :mod:`._polygons`) of an ASCII or binary PLY file.
+
+    Only the declared elements are read; after them only blank bytes may follow
+    (:func:`._extent.check_trailing`).
+    """
+    fmt, elements, offset = _parse_ply_header(head, name)
     by_name = {e.name: e for e in elements}
     if "vertex" not in by_name:
         raise MeshError(f"{name}: PLY file has no vertex element")
@@ -125,10 +133,16 @@ def read_ply(data: bytes, path: Path) -> tuple[np.ndarray, list]:
         if "tristrips" in by_name:
             raise MeshError(f"{name}: PLY triangle strips are not supported; store faces instead")
         raise MeshError(f"{name}: the file has no faces (a point cloud?)")
+    declared = " and ".join(f"{e.count} {e.name}" for e in elements) + " elements"
     if fmt == "ascii":
-        parsed = _read_ply_ascii(data[offset:], elements, name)
+        end = data_end(handle, offset, sum(e.count for e in elements), name)
+        check_trailing(handle, end, size, name, declared)
+        handle.seek(offset)
+        parsed = _read_ply_ascii(handle.read(end - offset), elements, name)
     else:
-        parsed = _read_ply_binary(data, offset, elements, "<" if fmt.endswith("little_endian") else ">", name)
+        order = "<" if fmt.endswith("little_endian") else ">"
+        parsed, end = _read_ply_binary(handle, offset, size, elements, order, name)
+        check_trailing(handle, end, size, name, declared)
     vertices = np.stack([np.asarray(parsed["vertex"][axis]) for axis in "xyz"], axis=1).astype(np.float64)
     return vertices, parsed["face"]
 
@@ -149,10 +163,6 @@ def _read_ply_ascii(body: bytes, elements: list[_PlyElement], name: str) -> dict
     needed = sum(e.count for e in elements)
     if needed > len(lines):
         raise MeshError(f"{name}: truncated file: header declares {needed} element lines, found {len(lines)}")
-    if needed < len(lines):
-        raise MeshError(
-            f"{name}: wrong element count: header declares {needed} element lines, found {len(lines)}"
-        )
     out, start = {}, 0
     for element in elements:
         block = [line.split() for line in lines[start:start + element.count]]
@@ -204,33 +214,32 @@ def _read_ply_ascii_fast(text: str, elements: list[_PlyElement], name: str) -> d
     return out
 
 
-def _read_ply_binary(data: bytes, offset: int, elements: list[_PlyElement], order: str, name: str) -> dict:
+def _read_ply_binary(handle: IO[bytes], offset: int, size: int, elements: list[_PlyElement], order: str,
+                     name: str) -> tuple[dict, int]:
+    """The declared elements of a binary PLY body starting at byte ``offset`` of a file of ``size``
+    bytes, and the offset where they end."""
     out = {}
     for element in elements:
         if element.name == "face":
-            out["face"], offset = _read_binary_faces(data, offset, element, order, name)
+            out["face"], offset = _read_binary_faces(handle, offset, size, element, order, name)
             continue
         if any(p[2] is not None for p in element.properties):
             raise MeshError(f"{name}: PLY element {element.name!r} has list properties; not supported")
         dtype = np.dtype([(p[0], order + p[1]) for p in element.properties])
-        size = dtype.itemsize * element.count
-        if offset + size > len(data):
+        n_bytes = dtype.itemsize * element.count
+        if offset + n_bytes > size:
             raise MeshError(
                 f"{name}: truncated file or wrong element count: {element.count} "
-                f"{element.name} records need {size} bytes, {len(data) - offset} remain"
+                f"{element.name} records need {n_bytes} bytes, {size - offset} remain"
             )
-        out[element.name] = np.frombuffer(data, dtype, element.count, offset)
-        offset += size
-    trailing = len(data) - offset
-    if trailing > 0 and data[offset:].strip(b" \t\r\n\0"):
-        raise MeshError(
-            f"{name}: wrong element count: {trailing} bytes follow the last element the header declares"
-        )
-    return out
+        out[element.name] = np.frombuffer(_read_at(handle, offset, n_bytes, name), dtype, element.count)
+        offset += n_bytes
+    return out, offset
 
 
-def _read_binary_faces(data: bytes, offset: int, element: _PlyElement, order: str, name: str):
-    """Faces of a binary PLY: a fast path when every face has the same vertex count."""
+def _read_binary_faces(handle: IO[bytes], offset: int, size: int, element: _PlyElement, order: str,
+                       name: str) -> tuple[list, int]:
+    """Faces of a binary PLY and where they end: a fast path when every face has the same vertex count."""
     list_index = _face_list_property(element, name)
     if list_index != 0:
         raise MeshError(f"{name}: PLY face lists must come first in the face element")
@@ -239,43 +248,90 @@ def _read_binary_faces(data: bytes, offset: int, element: _PlyElement, order: st
     if any(p[2] is not None for p in element.properties[1:]):
         raise MeshError(f"{name}: PLY faces with several list properties are not supported")
     count_dtype, index_dtype = np.dtype(order + count_type), np.dtype(order + index_type)
+    if count_dtype.kind == "f":
+        raise MeshError(f"{name}: PLY face lists need an integer count type, not {count_dtype.name}")
     n = element.count
     if n == 0:
         return [], offset
-    if offset + count_dtype.itemsize > len(data):
+    if offset + count_dtype.itemsize > size:
         raise MeshError(f"{name}: truncated file: no face data")
-    c = int(np.frombuffer(data, count_dtype, 1, offset)[0])
+    c = int(np.frombuffer(_read_at(handle, offset, count_dtype.itemsize, name), count_dtype)[0])
     if 3 <= c <= 1 << 16:
         uniform = np.dtype([("n", count_dtype), ("i", index_dtype, (c,))] + extra)
         end = offset + uniform.itemsize * n
-        if end <= len(data):
-            table = np.frombuffer(data, uniform, n, offset)
+        if end <= size:
+            table = np.frombuffer(_read_at(handle, offset, end - offset, name), uniform, n)
             if np.all(table["n"] == c):
-                return [(0, table["i"].astype(np.int64))], end
-    return _read_binary_faces_mixed(data, offset, n, count_dtype, index_dtype, extra, name)
-
-
-def _read_binary_faces_mixed(data, offset, n, count_dtype, index_dtype, extra, name):
-    """Variable-length faces: each record's offset depends on the previous count, so this
-    walks the records; only files that mix polygon sizes take this path."""
+                return [(0, _integer_indices(table["i"], name))], end
     extra_size = np.dtype(extra).itemsize if extra else 0
+    return _read_binary_faces_mixed(handle, offset, size, n, count_dtype, index_dtype, extra_size, name)
+
+
+def _read_binary_faces_mixed(handle: IO[bytes], offset: int, size: int, n: int, count_dtype: np.dtype,
+                             index_dtype: np.dtype, extra_size: int, name: str) -> tuple[list, int]:
+    """Variable-length faces (only files that mix polygon sizes take this path).
+
+    Each record's offset depends on the previous count, so a first pass walks the count fields
+    (:func:`_face_records`); numpy then gathers every index from the bytes of the records at once.
+    """
     min_record = count_dtype.itemsize + 3 * index_dtype.itemsize + extra_size
-    if offset + n * min_record > len(data):
+    if offset + n * min_record > size:
         raise MeshError(f"{name}: truncated file or wrong element count: {n} faces cannot fit")
-    counts = np.empty(n, np.int64)
-    rows = []
+    starts, counts, end = _face_records(handle, offset, size, n, count_dtype, index_dtype.itemsize, extra_size, name)
+    records = _read_at(handle, offset, end - offset, name)
+    corner = np.arange(int(counts.sum())) - np.repeat(np.cumsum(counts) - counts, counts)
+    position = np.repeat(starts - offset + count_dtype.itemsize, counts) + corner * index_dtype.itemsize
+    indices = np.empty(len(position), dtype=index_dtype)
+    for alignment in range(index_dtype.itemsize):  # the records put indices at any byte offset
+        at = position % index_dtype.itemsize == alignment
+        aligned = np.frombuffer(records, index_dtype, (len(records) - alignment) // index_dtype.itemsize, alignment)
+        indices[at] = aligned[position[at] // index_dtype.itemsize]
+    return group_polygons(counts, _integer_indices(indices, name, counts)), end
+
+
+def _face_records(handle: IO[bytes], offset: int, size: int, n: int, count_dtype: np.dtype, index_size: int,
+                  extra_size: int, name: str) -> tuple[np.ndarray, np.ndarray, int]:
+    """File offsets and vertex counts of ``n`` variable-length face records from ``offset`` on, and
+    where they end; the file is read ``CHUNK_BYTES`` at a time."""
+    count = struct.Struct(_STRUCT_ORDER[count_dtype.byteorder] + count_dtype.char)
+    starts, counts = np.empty(n, dtype=np.int64), np.empty(n, dtype=np.int64)
+    data, base, position = b"", offset, offset
     for i in range(n):
-        c = int(np.frombuffer(data, count_dtype, 1, offset)[0])
-        offset += count_dtype.itemsize
+        if position + count.size > base + len(data):
+            data, base = _read_at(handle, position, CHUNK_BYTES, name, count.size), position
+        c = count.unpack_from(data, position - base)[0]
         if c < 3:
             raise MeshError(f"{name}: face {i} has {c} vertices (a face needs at least 3; "
                             f"or a wrong element count)")
-        if offset + c * index_dtype.itemsize + extra_size > len(data):
+        starts[i], counts[i] = position, c
+        position += count.size + c * index_size + extra_size
+        if position > size:
             raise MeshError(f"{name}: truncated file: face {i} runs past the end")
-        rows.append(np.frombuffer(data, index_dtype, c, offset))
-        counts[i] = c
-        offset += c * index_dtype.itemsize + extra_size
-    return group_polygons(counts, rows), offset
+    return starts, counts, position
+
+
+def _read_at(handle: IO[bytes], offset: int, n_bytes: int, name: str, needed: int | None = None) -> bytes:
+    """``n_bytes`` of the file from ``offset`` on, or fewer where the file ends but at least ``needed``
+    (default: all)."""
+    handle.seek(offset)
+    data = handle.read(n_bytes)
+    if len(data) < (n_bytes if needed is None else needed):
+        raise MeshError(f"{name}: truncated file: it ends at byte {offset + len(data)}, inside the declared elements")
+    return data
+
+
+def _integer_indices(indices: np.ndarray, name: str, counts: np.ndarray | None = None) -> np.ndarray:
+    """``indices`` as int64, refusing stored floats that are not integers (never truncated).
+
+    ``indices`` holds one row per face, or, with ``counts`` (corners per face), all faces' indices in one row.
+    """
+    bad = non_integer(indices).reshape(-1) if indices.dtype.kind == "f" else None
+    if bad is not None and bad.any():
+        first = int(np.argmax(bad))
+        face = first // indices.shape[1] if counts is None else int(np.searchsorted(np.cumsum(counts), first, "right"))
+        raise MeshError(f"{name}: face {face} has a vertex index that is not an integer "
+                        f"({float(indices.reshape(-1)[first])!r})")
+    return indices.astype(np.int64)
 
 
 def write_labelled_ply(path: str | os.PathLike, mesh: Mesh, labels: np.ndarray) -> None:
@@ -295,6 +351,22 @@ def write_labelled_ply(path: str | os.PathLike, mesh: Mesh, labels: np.ndarray) 
     write_ply(path, mesh.vertices, mesh.faces, colors, triangle_labels)
 
 
+#: How every PLY written by :func:`write_ply` begins.
+SIGNATURE = b"ply\nformat binary_little_endian 1.0\ncomment written by multinmf\n"
+
+
+def written_by_multinmf(path: str | os.PathLike) -> bool:
+    """True for a regular file that begins as :func:`write_ply` writes."""
+    path = Path(path)
+    try:
+        if not path.is_file():  # never open a FIFO (it would block) or a device
+            return False
+        with open(path, "rb") as handle:
+            return handle.read(len(SIGNATURE)) == SIGNATURE
+    except OSError:
+        return False
+
+
 def write_ply(path, vertices, faces, colors, labels) -> None:
     """Binary little-endian PLY of a triangle mesh with a colour and a label per face.
 
@@ -303,16 +375,17 @@ def write_ply(path, vertices, faces, colors, labels) -> None:
     path : str or path-like
         Written atomically (:func:`multinmf.fileio.atomic_open`).
     vertices : (n, 3) float array
-        Stored as float32.
+        Stored as float32, or as float64 where float32 would turn coordinates into infinities or zeros.
     faces : (m, 3) int array
     colors : (m, 3) uint8 array
         ``red green blue`` per face.
     labels : (m,) int array
         ``label`` per face.
     """
-    header = (
-        "ply\nformat binary_little_endian 1.0\ncomment written by multinmf\n"
-        f"element vertex {len(vertices)}\nproperty float x\nproperty float y\nproperty float z\n"
+    vertices = np.asarray(vertices, dtype=np.float64)
+    kind, dtype = ("float", "<f4") if _fits_float32(vertices) else ("double", "<f8")
+    header = SIGNATURE.decode("ascii") + (
+        f"element vertex {len(vertices)}\nproperty {kind} x\nproperty {kind} y\nproperty {kind} z\n"
         f"element face {len(faces)}\nproperty list uchar int vertex_indices\n"
         "property uchar red\nproperty uchar green\nproperty uchar blue\nproperty int label\n"
         "end_header\n"
@@ -322,5 +395,12 @@ def write_ply(path, vertices, faces, colors, labels) -> None:
     table["n"], table["v"], table["rgb"], table["label"] = 3, faces, colors, labels
     with atomic_open(path, "wb") as handle:
         handle.write(header.encode("ascii"))
-        handle.write(np.asarray(vertices, dtype="<f4").tobytes())
+        handle.write(vertices.astype(dtype).tobytes())
         handle.write(table.tobytes())
+
+
+def _fits_float32(values: np.ndarray) -> bool:
+    """Whether every value is 0 or of a magnitude float32 holds as a normal number."""
+    magnitude = np.abs(values[values != 0])
+    info = np.finfo(np.float32)
+    return not len(magnitude) or bool(magnitude.max() <= info.max and magnitude.min() >= info.tiny)

@@ -20,9 +20,12 @@ def write_seg(path: str | os.PathLike, labels: np.ndarray) -> None:
 def read_seg(path: str | os.PathLike) -> np.ndarray:
     """Read a ``.seg`` file: (m,) int64 labels."""
     try:
-        text = Path(path).read_text()
+        text = Path(path).read_bytes().decode("ascii")
     except OSError as err:
         raise MultinmfError(f"{path}: cannot read segmentation ({err.strerror or err})") from None
+    except UnicodeDecodeError as err:
+        raise MultinmfError(f"{path}: not a segmentation file (byte {err.start} is not ASCII text; "
+                            "expected one integer label per line)") from None
     try:
         values = np.array(text.split(), dtype=np.float64)
     except ValueError:

@@ -21,175 +21,24 @@ triangle count. Anything else (failed, partial, changed input, other parameters)
 from __future__ import annotations
 
 import datetime as _dt
-import glob
 import json
 import os
 import sys
 import time
-import unicodedata
-from dataclasses import dataclass
 from pathlib import Path, PurePosixPath
 from typing import Any, Callable, Sequence
 
-from . import __version__
-from .cluster import connect_scheduler, dashboard_message, start_local_cluster
-from .errors import MultinmfError, ParameterError
-from .formats import MESH_EXTENSIONS
-from .formats.ply import ply_face_count
-from .outputs import OutputSet
+from .. import __version__
+from ..cluster import (CONNECT_TIMEOUT, calm_local_worker, connect_scheduler, dashboard_message, dask_quiet,
+                       start_local_cluster)
+from ..errors import MultinmfError, ParameterError, failure_message
+from ..formats.ply import ply_face_count
+from ..outputs import OutputSet
+from .inputs import MANIFEST, OUTPUT_KINDS, Item, absolute, check_outputs, collect_inputs
+
+__all__ = ["MANIFEST", "Item", "check_outputs", "collect_inputs", "completed_record", "run_batch", "segment_task"]
 
 EXIT_OK, EXIT_FAILED = 0, 1
-MANIFEST = "manifest.json"
-
-
-# ----------------------------------------------------------------------------- inputs -> outputs
-
-
-@dataclass(frozen=True)
-class Item:
-    """One mesh of the batch: where it is and where its outputs go."""
-
-    source: Path            # absolute, normalised path of the mesh
-    shown: str              # the path as the user would recognise it (for messages, manifest)
-    relative: PurePosixPath  # output path without extension, relative to --out
-
-    def outputs(self, out: Path, ks: Sequence[int | str]) -> list[OutputSet]:
-        """One output set per k: ``<stem>.ply|seg|json``, or ``<stem>_k4.*`` … for several k."""
-        base = out.joinpath(*self.relative.parts)
-        single = OutputSet(*(base.with_name(f"{base.name}.{kind}") for kind in ("ply", "seg", "json")))
-        return [single] if len(ks) == 1 else [single.for_k(k) for k in ks]
-
-
-def _is_mesh_name(name: str) -> bool:
-    return not name.startswith(".") and os.path.splitext(name)[1].lower() in MESH_EXTENSIONS
-
-
-def _abs(path: str | os.PathLike) -> Path:
-    """Absolute, normalised path (``..`` resolved lexically; symlinks kept)."""
-    return Path(os.path.abspath(os.fspath(path)))
-
-
-def _walk(directory: Path, exclude: Path | None) -> list[Path]:
-    found = []
-    for root, dirs, files in os.walk(directory):
-        root_path = Path(root)
-        if exclude is not None:
-            dirs[:] = [d for d in dirs if _abs(root_path / d) != exclude]
-        dirs.sort()
-        found.extend(root_path / f for f in sorted(files) if _is_mesh_name(f))
-    return found
-
-
-def _glob_root(pattern: str) -> Path:
-    """The leading directories of ``pattern`` that hold no glob character."""
-    parts = Path(pattern).parts
-    fixed = []
-    for part in parts[:-1]:
-        if glob.has_magic(part):
-            break
-        fixed.append(part)
-    return _abs(Path(*fixed)) if fixed else _abs(".")
-
-
-def _safe_part(part: str) -> str:
-    """One path component that cannot climb out of, or hide in, the output directory."""
-    part = "".join("_" if unicodedata.category(ch) == "Cc" else ch for ch in part)
-    part = part.replace("/", "_").replace("\0", "_")
-    if part in ("", ".", ".."):
-        return part.replace(".", "_") or "_"
-    return part
-
-
-def collect_inputs(inputs: Sequence[str | os.PathLike], out: Path | None = None) -> list[Item]:
-    """Expand files, directories (recursively) and globs into the meshes of a batch.
-
-    The input root is the deepest directory that contains every input (a directory input, the
-    folder of a file input, the fixed leading folders of a glob). A mesh's outputs go to
-    ``OUT/<its path relative to that root>/<stem>.*``: two files with the same name in different
-    folders keep their folders. Meshes whose output stems still clash (``x.off`` and ``x.ply``, or
-    names that differ only in case) get ``_<extension>`` and then a counter appended; the first
-    (in sorted order) keeps the plain name. A directory walk or a glob that reaches into ``out``
-    skips the files there (a rerun must not segment the outputs); ``out`` itself may not be an
-    input directory.
-
-    Raises
-    ------
-    ParameterError
-        An input that does not exist, a glob that matches nothing, or no mesh at all.
-    """
-    exclude = None if out is None else _abs(out)
-    sources: dict[Path, str] = {}  # absolute path -> the path as the user wrote it
-    roots: list[Path] = []
-
-    def discovered(path: Path, base: Path) -> None:
-        # found under ``base`` by a walk or a glob: skip earlier outputs (files under --out),
-        # unless the whole search lies inside --out
-        absolute = _abs(path)
-        if exclude is None or not absolute.is_relative_to(exclude) or base.is_relative_to(exclude):
-            sources.setdefault(absolute, str(path))
-
-    for raw in inputs:
-        text = os.fspath(raw)
-        path = Path(text)
-        if path.is_dir():
-            if exclude is not None and _abs(path) == exclude:
-                raise ParameterError(f"{text}: --out must not be an input directory "
-                                     "(its outputs would be inputs of the next run)")
-            roots.append(_abs(path))
-            for found in _walk(path, exclude):
-                discovered(found, roots[-1])
-        elif path.exists():
-            roots.append(_abs(path).parent)
-            sources.setdefault(_abs(path), text)
-        elif glob.has_magic(text):
-            matches = sorted(glob.glob(text, recursive=True))
-            if not matches:
-                raise ParameterError(f"{text}: no file matches this pattern")
-            roots.append(_glob_root(text))
-            for match in map(Path, matches):
-                if match.is_dir():
-                    for found in _walk(match, exclude):
-                        discovered(found, roots[-1])
-                elif _is_mesh_name(match.name):
-                    discovered(match, roots[-1])
-        else:
-            raise ParameterError(f"{text}: no such file or directory")
-    if not sources:
-        raise ParameterError("no mesh files found in the inputs "
-                             f"(looked for {', '.join(MESH_EXTENSIONS)})")
-    root = Path(os.path.commonpath([str(r) for r in roots]))
-    items, taken = [], {MANIFEST.rsplit(".", 1)[0].casefold()}  # OUT/manifest.json is reserved
-    wanted = []
-    for source, shown in sources.items():
-        rel = source.relative_to(root) if source.is_relative_to(root) else Path(*source.parts[1:])
-        folders = [_safe_part(p) for p in rel.parts[:-1]]
-        stem = _safe_part(Path(rel.parts[-1]).stem)
-        wanted.append((PurePosixPath(*folders, stem), source, shown))
-    wanted.sort(key=lambda entry: (str(entry[0]), str(entry[1])))
-    for base, source, shown in wanted:
-        candidate, ext = base, source.suffix[1:].lower() or "mesh"
-        if str(candidate).casefold() in taken:
-            candidate = base.with_name(f"{base.name}_{ext}")
-        counter = 2
-        while str(candidate).casefold() in taken:
-            candidate = base.with_name(f"{base.name}_{ext}_{counter}")
-            counter += 1
-        taken.add(str(candidate).casefold())
-        items.append(Item(source, shown, candidate))
-    return items
-
-
-def check_outputs(items: Sequence[Item], out: Path, ks: Sequence[int | str]) -> None:
-    """Refuse outputs that would leave ``out`` (through symlinks) or overwrite an input."""
-    real_out = out.resolve()
-    inputs = {item.source.resolve() for item in items}
-    for item in items:
-        for path in (path for outputs in item.outputs(out, ks) for path in outputs.files()):
-            real = path.resolve()
-            if not real.is_relative_to(real_out):
-                raise ParameterError(f"{path}: output would be written outside {out} (symlink?)")
-            if real in inputs:
-                raise ParameterError(f"{path}: output would overwrite an input mesh; choose another --out")
 
 
 # ----------------------------------------------------------------------------- the task
@@ -204,20 +53,16 @@ def _json_roundtrip(value: Any) -> Any:
     return json.loads(json.dumps(value))
 
 
-def _error_message(source: str, err: BaseException) -> str:
-    if isinstance(err, MultinmfError):
-        return str(err)
-    text = str(err).strip() or "(no message)"
-    return f"{source}: {type(err).__name__}: {text}"
-
-
-def segment_task(source: str, outputs: list[OutputSet], ks: list[int | str], params: dict[str, Any]) -> dict[str, Any]:
+def segment_task(source: str, outputs: list[OutputSet], ks: list[int | str], params: dict[str, Any],
+                 max_faces: int | None = None) -> dict[str, Any]:
     """Segment one mesh and write its outputs; the unit of work of a batch (runs on a worker).
 
-    Loads ``source``, runs ``segment_many(mesh, None, ks, **params)`` with BLAS capped to one
-    thread, and writes each k's ``ply``, ``seg`` and, last, ``json`` (each atomically; old JSONs
-    are removed first, so a crash never leaves a JSON beside outputs it does not describe).
-    Never raises for a bad mesh.
+    Loads ``source`` under the face limit of ``segment`` (``max_faces``, else what the budget
+    ``params["max_memory"]`` allows; :func:`multinmf.mesh.face_limit`), runs
+    ``segment_many(mesh, None, ks, **params)`` with BLAS capped to one thread, and writes each
+    k's ``ply``, ``seg`` and, last, ``json`` (each atomically; old JSONs are removed first, so a
+    crash never leaves a JSON beside outputs it does not describe). Never raises for a bad mesh;
+    its error names it.
 
     Returns
     -------
@@ -230,9 +75,11 @@ def segment_task(source: str, outputs: list[OutputSet], ks: list[int | str], par
 
     from threadpoolctl import threadpool_limits
 
-    from .api import segment_many
-    from .formats import load_mesh
-    from .outputs import write_outputs
+    from ..api import segment_many
+    from ..formats import load_mesh
+    from ..mesh import face_limit
+    from ..outputs import write_outputs
+    from ..params import make_params
 
     start, start_cpu = time.perf_counter(), time.process_time()
     status: dict[str, Any] = {"status": "failed", "error": None, "seconds": None, "cpu_seconds": None,
@@ -243,7 +90,7 @@ def segment_task(source: str, outputs: list[OutputSet], ks: list[int | str], par
             Path(output.json).unlink(missing_ok=True)
         stamp = _input_stamp(source)
         with threadpool_limits(limits=1):
-            mesh = load_mesh(source)
+            mesh = load_mesh(source, max_faces=face_limit(make_params(params).max_memory, max_faces))
             load_seconds = time.perf_counter() - start
             results = segment_many(mesh, None, ks, **params, progress=False)
             for output in outputs:
@@ -260,7 +107,7 @@ def segment_task(source: str, outputs: list[OutputSet], ks: list[int | str], par
                 path.unlink(missing_ok=True)
             except OSError:
                 pass
-        status["error"] = _error_message(source, err)
+        status["error"] = failure_message(source, err)
     status["seconds"] = round(time.perf_counter() - start, 4)
     status["cpu_seconds"] = round(time.process_time() - start_cpu, 4)
     return status
@@ -304,7 +151,8 @@ def completed_record(source: Path, outputs: OutputSet, k: int | str, params: dic
 # ----------------------------------------------------------------------------- the run
 
 
-def _connect(scheduler: str | None, security, workers: int | None, n_tasks: int, log: Callable[[str], None]):
+def _connect(scheduler: str | None, security, workers: int | None, n_tasks: int, log: Callable[[str], None],
+             connect_timeout: float = CONNECT_TIMEOUT):
     """(client, cluster or None, description dict) for the chosen engine."""
     from distributed import Client
 
@@ -316,7 +164,7 @@ def _connect(scheduler: str | None, security, workers: int | None, n_tasks: int,
         log(dashboard_message(cluster))
         return client, cluster, {"scheduler": cluster.scheduler_address, "local": True,
                                  "workers": n_workers, "dashboard": cluster.dashboard_link}
-    client = connect_scheduler(scheduler, security, log)
+    client = connect_scheduler(scheduler, security, log, connect_timeout)
     return client, None, {"scheduler": scheduler, "local": False, "workers": len(client.nthreads())}
 
 
@@ -326,8 +174,8 @@ def _now() -> str:
 
 def _entry(item: Item, out: Path, ks: Sequence[int | str], status: str, **fields: Any) -> dict[str, Any]:
     def relative(outputs: OutputSet) -> dict[str, str]:
-        return {kind: str(PurePosixPath(*Path(path).relative_to(out).parts))
-                for kind, path in (("ply", outputs.ply), ("seg", outputs.seg), ("json", outputs.json))}
+        return {kind: str(PurePosixPath(*Path(getattr(outputs, kind)).relative_to(out).parts))
+                for kind in OUTPUT_KINDS}
 
     sets = item.outputs(out, ks)
     outputs = relative(sets[0]) if len(ks) == 1 else {f"k{k}": relative(o) for k, o in zip(ks, sets)}
@@ -339,7 +187,7 @@ def _entry(item: Item, out: Path, ks: Sequence[int | str], status: str, **fields
 
 def _write_manifest(out: Path, header: dict[str, Any], entries: list[dict[str, Any]],
                     timings: dict[str, float]) -> None:
-    from .outputs import write_json
+    from ..outputs import write_json
 
     counts = {"total": len(entries)}
     for name in ("done", "failed", "pending"):
@@ -358,7 +206,7 @@ def _completed(item: Item, out: Path, ks: Sequence[int | str], params: dict[str,
 
 def run_batch(inputs: Sequence[str], out: Path, ks: Sequence[int | str], params: dict[str, Any], *,
               workers: int | None = None, scheduler: str | None = None, security=None,
-              quiet: bool = False) -> int:
+              quiet: bool = False, max_faces: int | None = None, connect_timeout: float = CONNECT_TIMEOUT) -> int:
     """Segment every mesh of ``inputs`` into ``out``: 0 when every mesh is done, 1 when any failed.
 
     Parameters
@@ -378,7 +226,12 @@ def run_batch(inputs: Sequence[str], out: Path, ks: Sequence[int | str], params:
     security : distributed.security.Security, optional
         TLS settings for ``scheduler``.
     quiet : bool
-        No progress or messages on stderr.
+        No progress, messages or Dask warnings on stderr; failed meshes are still reported.
+    max_faces : int, optional
+        Refuse meshes with more faces (default: what ``params["max_memory"]`` allows), as
+        ``segment --max-faces`` does (:func:`multinmf.mesh.face_limit`).
+    connect_timeout : float
+        Seconds to wait for ``scheduler`` before giving up.
 
     Raises
     ------
@@ -395,12 +248,12 @@ def run_batch(inputs: Sequence[str], out: Path, ks: Sequence[int | str], params:
         raise MultinmfError("multinmf batch needs Dask: pip install 'dask[distributed]'") from None
     if out.exists() and not out.is_dir():
         raise ParameterError(f"{out}: --out exists and is not a directory")
-    items = collect_inputs(inputs, out)
+    items = collect_inputs(inputs, out, ks)
     try:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as err:
         raise ParameterError(f"{out}: cannot create the output directory ({err.strerror or err})") from None
-    out = _abs(out)
+    out = absolute(out)
     check_outputs(items, out, ks)
 
     k_record = ks[0] if len(ks) == 1 else list(ks)
@@ -428,25 +281,28 @@ def run_batch(inputs: Sequence[str], out: Path, ks: Sequence[int | str], params:
     from tqdm import tqdm
 
     cluster_start = time.perf_counter()
-    client, cluster, header["cluster"] = _connect(scheduler, security, workers, len(todo), log)
-    timings["cluster_start"] = time.perf_counter() - cluster_start
-    bar = tqdm(total=len(items), initial=len(items) - len(todo), desc="meshes", unit="mesh",
-               file=sys.stderr, disable=quiet, dynamic_ncols=True)
-    run_start = time.perf_counter()
-    try:
-        _write_manifest(out, header, entries, timings)
-        _run_tasks(client, items, todo, entries, out, ks, params, bar,
-                   lambda: _write_manifest(out, header, entries, timings))
-    finally:
-        bar.close()
-        timings["run"] = time.perf_counter() - run_start
+    with dask_quiet(quiet):
+        client, cluster, header["cluster"] = _connect(scheduler, security, workers, len(todo), log, connect_timeout)
+        timings["cluster_start"] = time.perf_counter() - cluster_start
+        bar = tqdm(total=len(items), initial=len(items) - len(todo), desc="meshes", unit="mesh",
+                   file=sys.stderr, disable=quiet, dynamic_ncols=True)
+        run_start = time.perf_counter()
         try:
-            client.close()
             if cluster is not None:
-                cluster.close()
-        finally:
-            timings["total"] = time.perf_counter() - started
+                client.run(calm_local_worker, quiet)
             _write_manifest(out, header, entries, timings)
+            _run_tasks(client, items, todo, entries, out, ks, params, max_faces, bar,
+                       lambda: _write_manifest(out, header, entries, timings))
+        finally:
+            bar.close()
+            timings["run"] = time.perf_counter() - run_start
+            try:
+                client.close()
+                if cluster is not None:
+                    cluster.close()
+            finally:
+                timings["total"] = time.perf_counter() - started
+                _write_manifest(out, header, entries, timings)
     failed = [e for e in entries if e["status"] != "done"]
     done = len(entries) - len(failed)
     log(f"{done} done, {len(failed)} failed in {timings['total']:.1f} s; manifest {out / MANIFEST}")
@@ -454,7 +310,8 @@ def run_batch(inputs: Sequence[str], out: Path, ks: Sequence[int | str], params:
 
 
 def _run_tasks(client, items: list[Item], todo: list[int], entries: list[dict], out: Path,
-               ks: Sequence[int | str], params: dict[str, Any], bar, save: Callable[[], None]) -> None:
+               ks: Sequence[int | str], params: dict[str, Any], max_faces: int | None, bar,
+               save: Callable[[], None]) -> None:
     """Submit one task per mesh (largest files first) and record each status as it arrives."""
     from distributed import as_completed
 
@@ -467,7 +324,7 @@ def _run_tasks(client, items: list[Item], todo: list[int], entries: list[dict], 
     futures = {}
     for index in sorted(todo, key=lambda i: -size(i)):
         item = items[index]
-        future = client.submit(segment_task, str(item.source), item.outputs(out, ks), list(ks), params,
+        future = client.submit(segment_task, str(item.source), item.outputs(out, ks), list(ks), params, max_faces,
                                pure=False, priority=len(todo) - len(futures))
         futures[future] = index
     last_save = time.monotonic()
