@@ -173,6 +173,13 @@ def test_one_bad_model_is_a_failed_row_and_the_tables_are_written(bad_psb, tmp_p
 # ----------------------------------------------------------------------------- batch --quiet and Ctrl-C
 
 
+def _as_from_a_terminal() -> None:
+    """In the child: SIGINT unblocked and at its default, as a shell starts a command (the test
+    runner's own signal state, e.g. a mask left by a library thread, must not leak into it)."""
+    signal.pthread_sigmask(signal.SIG_SETMASK, [])
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def test_batch_quiet_ctrl_c_prints_only_failures_and_the_interruption(tmp_path):
     good = write_mesh(tmp_path / "meshes" / "m0.off", 20000)  # a few seconds each
     for index in range(1, 4):  # enough work left to interrupt, even when the failure is reported late
@@ -183,7 +190,7 @@ def test_batch_quiet_ctrl_c_prints_only_failures_and_the_interruption(tmp_path):
     command = [sys.executable, "-m", "multinmf", "batch", "meshes", "--out", "out", "-k", "4",
                "--workers", "1", "--quiet"]
     process = subprocess.Popen(command, cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                               start_new_session=True, text=True)
+                               start_new_session=True, text=True, preexec_fn=_as_from_a_terminal)
     try:
         with deadline(120):
             first = process.stderr.readline()  # the failure, while the good meshes are still running
