@@ -35,10 +35,8 @@ def add_parser(commands: Any) -> argparse.ArgumentParser:
 def run(args: argparse.Namespace) -> int:
     """Run ``multinmf batch``: 0 when every mesh is done, 1 when any failed."""
     from ..batch import run_batch
-    from ..params import make_params
 
     params = pipeline_params(args)
-    make_params(params)  # one-line ParameterError before any work
     del params["progress"]  # the batch shows one bar over the meshes
     security = cluster_security(args)
     return run_batch(args.inputs, args.out, args.k, params, workers=args.workers, scheduler=args.scheduler,

@@ -62,7 +62,6 @@ def run(args: argparse.Namespace) -> int:
     from ..formats import declared_face_count, load_mesh
     from ..mesh import face_limit
     from ..outputs import write_outputs
-    from ..params import make_params
 
     output_sets = _output_sets(args)
     _check_outputs(args, output_sets)
@@ -70,7 +69,6 @@ def run(args: argparse.Namespace) -> int:
     client = None
     try:
         params = pipeline_params(args)  # refuse bad parameters before reading the mesh
-        make_params(params)
         security = cluster_security(args)
         if args.scheduler is not None and args.resolution == "full":
             raise ParameterError("--scheduler runs the multires refinement's patches; "

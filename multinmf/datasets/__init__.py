@@ -35,14 +35,16 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
-import trimesh
 from numpy.typing import NDArray
 
 from ..errors import ParameterError
-
 from .isosurface import Spec, capsule, ellipsoid, extract, is_clean, rounded_box
+
+if TYPE_CHECKING:
+    import trimesh
 
 __all__ = [
     "DEFAULT_FACES",
@@ -116,6 +118,8 @@ class SyntheticMesh:
             Mesh with the same vertices and faces (copied, writeable); the
             labels are stored in ``face_attributes["label"]``.
         """
+        import trimesh  # only here: importing the shapes (and the command line) stays cheap
+
         return trimesh.Trimesh(
             vertices=np.array(self.vertices),
             faces=np.array(self.faces),

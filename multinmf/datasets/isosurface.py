@@ -15,7 +15,6 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
-import trimesh
 from numpy.typing import NDArray
 
 __all__ = [
@@ -384,6 +383,8 @@ def is_clean(vertices: NDArray[np.float64], faces: NDArray[np.int64]) -> bool:
         (zero-area) faces, is watertight with consistent winding, is one
         component with Euler characteristic 2, and has positive volume.
     """
+    import trimesh  # only when a shape is built: importing the shapes stays cheap
+
     if faces.shape[0] == 0:
         return False
     mesh = trimesh.Trimesh(vertices, faces, process=False, validate=False)
