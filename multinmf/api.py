@@ -102,8 +102,11 @@ class SegmentationSolver:
         """Validate a number of segments against the mesh (and the proxy); ``"auto"`` passes."""
         k = check_k(n_segments, self.mesh.n_faces)
         if self.proxy is not None and k != AUTO_K and k > self.proxy.mesh.n_faces:
-            raise ParameterError(f"n_segments={k} exceeds the {self.proxy.mesh.n_faces} faces of the proxy; "
-                                 f"raise --proxy-faces")
+            n_proxy = self.proxy.mesh.n_faces
+            if n_proxy < self.params.proxy_faces:  # the mesh itself simplifies to fewer faces
+                raise ParameterError(f"n_segments={k} exceeds the {n_proxy} distinct faces the mesh "
+                                     f"simplifies to (repeated or degenerate faces)")
+            raise ParameterError(f"n_segments={k} exceeds the {n_proxy} faces of the proxy; raise --proxy-faces")
         return k
 
     def segment(self, n_segments: int | str = 5, **params: Any) -> Segmentation:

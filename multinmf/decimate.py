@@ -21,9 +21,11 @@ def decimate(vertices: np.ndarray, faces: np.ndarray, target: int) -> tuple[np.n
     ``_WELD_FRACTION`` of the mean edge length are collapsed (degenerate and duplicate triangles
     dropped), an input more than ``_CLUSTER_RATIO`` times the target is reduced to about
     ``_CLUSTER_FACES`` times the target by vertex clustering on a grid (:func:`_cluster_vertices`),
-    and large coordinates are scaled down to a box ``_MAX_EXTENT`` wide; decimation then runs in up to
+    and the mesh is moved and scaled to a fixed box (``_BOX_EXPONENT``); decimation then runs in up to
     ``_QEM_PASSES`` passes (each re-initialises the normals its flip test compares against),
     welding again between passes, until the face count is within ``_TOLERANCE`` of the target.
+    Shapes no collapse can simplify (repeated triangles, fans around one edge) are reduced by
+    :func:`_unstall`.
 
     Parameters
     ----------
@@ -48,11 +50,11 @@ def decimate(vertices: np.ndarray, faces: np.ndarray, target: int) -> tuple[np.n
         return V, F
     V, F = _weld_short_edges(V, F)
     if len(F) > _CLUSTER_RATIO * target:
-        V, F = _cluster_vertices(V, F, _CLUSTER_FACES * target)
-    size = float(np.ptp(V, axis=0).max()) if len(V) else 0.0
-    origin, scale = (V.min(axis=0), size / _MAX_EXTENT) if size > _MAX_EXTENT else (np.zeros(3), 1.0)
-    if scale != 1.0:
-        V = (V - origin) / scale
+        V_clustered, F_clustered = _cluster_vertices(V, F, _CLUSTER_FACES * target)
+        if len(F_clustered) >= target:  # a surface folded far beyond its box can collapse to nothing
+            V, F = V_clustered, F_clustered
+    origin, exponent = V.min(axis=0), _box_exponent(V)
+    V = np.ldexp(V - origin, exponent)
     for _ in range(_QEM_PASSES):
         if len(F) <= _TOLERANCE * target:
             break
@@ -60,7 +62,16 @@ def decimate(vertices: np.ndarray, faces: np.ndarray, target: int) -> tuple[np.n
         if len(F_small) == 0 or len(F_small) >= len(F):
             break
         V, F = _weld_short_edges(np.asarray(V_small, dtype=np.float64), np.asarray(F_small, dtype=np.int64))
-    return (V * scale + origin if scale != 1.0 else V), F
+    if len(F) > _STALLED * target:
+        V, F = _unstall(V, F, target)
+    return np.ldexp(V, -exponent) + origin, F
+
+
+def _box_exponent(vertices: np.ndarray) -> int:
+    """The power of two that makes the widest side of the bounding box ``2**(_BOX_EXPONENT - 1)``
+    to ``2**_BOX_EXPONENT`` wide (0 for a point)."""
+    size = float(np.ptp(vertices, axis=0).max())
+    return _BOX_EXPONENT - int(np.frexp(size)[1]) if size > 0 else 0
 
 
 #: decimate: edges shorter than this fraction of the mean edge length are collapsed first.
@@ -71,9 +82,14 @@ _WELD_FRACTION = 1e-2
 _CLUSTER_RATIO = 8
 #: ... down to about this many times the target.
 _CLUSTER_FACES = 4
-#: decimate: meshes wider than this are scaled down to it (fast-simplification's error thresholds
-#: are absolute: 1e-9 (iteration + 3)^7, so very large coordinates stop its collapses early).
-_MAX_EXTENT = 10.0
+#: decimate: a result over this many times the target has stalled (repeated triangles, fans
+#: of triangles around one edge: shapes no collapse can simplify); see :func:`_unstall`.
+_STALLED = 2
+#: decimate: quadric decimation runs on a copy moved to the origin and scaled by a power of two
+#: to a box 4 to 8 wide: fast-simplification's error thresholds are absolute (1e-9 (iteration +
+#: 3)^7), so a fixed box gives the same proxy at any scale (exactly, for scales that are powers of
+#: two), and very large coordinates no longer stop its collapses early.
+_BOX_EXPONENT = 3
 #: decimate: at most this many quadric decimation passes ...
 _QEM_PASSES = 4
 #: ... stopping once the face count is within this factor of the target.
@@ -91,6 +107,25 @@ def _compact(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.nd
     used[faces.ravel()] = True
     new_id = np.cumsum(used) - 1
     return vertices[used], new_id[faces]
+
+
+def _unstall(vertices: np.ndarray, faces: np.ndarray, target: int) -> tuple[np.ndarray, np.ndarray]:
+    """Reduce a mesh that quadric decimation could not: drop repeated triangles, then merge all
+    the vertices of each cell of a grid a fraction of its box wide (connected or not, unlike
+    :func:`_cluster_vertices`), coarser each time, while the result is over the target and not
+    empty."""
+    V, F = _merge_connected(vertices, faces, np.zeros(0, np.int64), np.zeros(0, np.int64))
+    cells_across = np.sqrt(target)
+    while len(F) > _STALLED * target and cells_across >= 1:
+        h = float(np.ptp(V, axis=0).max()) / cells_across
+        cell = np.floor((V - V.min(axis=0)) / h).astype(np.int64) if h > 0 else np.zeros_like(V, np.int64)
+        _, first, same_cell = np.unique(cell, axis=0, return_index=True, return_inverse=True)
+        V_clustered, F_clustered = _merge_connected(V, F, np.arange(len(V)), first[same_cell.ravel()])
+        if len(F_clustered) == 0:
+            break
+        V, F = V_clustered, F_clustered
+        cells_across /= 2
+    return V, F
 
 
 def _weld_short_edges(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -96,8 +96,10 @@ class DualGraph:
 def dual_graph(mesh: Mesh) -> DualGraph:
     """Build the dual graph of ``mesh``.
 
-    Faces are adjacent when they share an edge of the welded mesh. An edge shared by three or
-    more faces (non-manifold) connects every pair of them; boundary edges connect nothing.
+    Faces are adjacent when they share an edge of the welded mesh. The faces around an edge shared
+    by three or more faces (non-manifold) are linked in a ring, in their angular order around the
+    edge: each to its two neighbours, so that a fan of ``s`` faces gives ``s`` pairs, not
+    ``s (s - 1) / 2`` (three faces are all linked either way). Boundary edges connect nothing.
 
     Returns
     -------
@@ -134,10 +136,11 @@ def dual_graph(mesh: Mesh) -> DualGraph:
             pairs.append(np.stack([np.minimum(a, b), np.maximum(a, b)], axis=1))
             shared.append(edge)
         else:
-            members = np.sort(sorted_faces[group_starts[:, None] + np.arange(size)], axis=1)
-            first, second = np.triu_indices(size, 1)
-            pairs.append(np.stack([members[:, first].ravel(), members[:, second].ravel()], axis=1))
-            shared.append(np.repeat(edge, len(first), axis=0))
+            members = sorted_faces[group_starts[:, None] + np.arange(size)]
+            ring = _fan_ring(mesh.normalized.vertices, F, edge, members)
+            nxt = np.roll(ring, -1, axis=1)
+            pairs.append(np.stack([np.minimum(ring, nxt).ravel(), np.maximum(ring, nxt).ravel()], axis=1))
+            shared.append(np.repeat(edge, size, axis=0))
         group_size.append(np.full(len(pairs[-1]), size))
     if not pairs:
         return DualGraph(np.zeros((0, 2), np.int64), np.zeros((0, 2), np.int64), m)
@@ -159,6 +162,35 @@ def dual_graph(mesh: Mesh) -> DualGraph:
         pair_key = pairs[order, 0] * np.int64(m) + pairs[order, 1]
         order = order[np.r_[True, pair_key[1:] != pair_key[:-1]]]
     return DualGraph(pairs[order], shared[order], m)
+
+
+def _fan_ring(vertices: np.ndarray, faces: np.ndarray, edge: np.ndarray, members: np.ndarray) -> np.ndarray:
+    """The faces of each fan sorted by their angle around the fan's edge.
+
+    Parameters
+    ----------
+    vertices : (n, 3) float array
+    faces : (m, 3) int array
+        Welded faces.
+    edge : (g, 2) int array
+        The shared edge ``(u, v)`` of each of ``g`` fans.
+    members : (g, s) int array
+        The ``s`` faces around each edge.
+
+    Returns
+    -------
+    (g, s) int array
+        ``members`` of each row in the order of the angle of their third vertex about the edge
+        axis (ties in face order).
+    """
+    members = np.sort(members, axis=1)
+    u, v = vertices[edge[:, 0]], vertices[edge[:, 1]]
+    axis = v - u
+    x = np.cross(axis, np.eye(3)[np.argmin(np.abs(axis), axis=1)])  # any direction across the edge
+    y = np.cross(axis, x)
+    third = vertices[faces[members].sum(axis=2) - edge.sum(axis=1)[:, None]] - u[:, None, :]
+    angle = np.arctan2(np.einsum("gsk,gk->gs", third, y), np.einsum("gsk,gk->gs", third, x))
+    return np.take_along_axis(members, np.argsort(angle, axis=1, kind="stable"), axis=1)
 
 
 def shared_edge_lengths(mesh: Mesh, graph: DualGraph) -> np.ndarray:

@@ -69,21 +69,47 @@ def cut_concavity(labels: np.ndarray, mesh: Mesh, graph: DualGraph, eta: float =
     cut = np.asarray(labels)[i] != np.asarray(labels)[j]
     if not cut.any():
         return 0.0
+    edge, first = _mesh_edges(graph)
     length = shared_edge_lengths(mesh, graph)
-    bend = local_distances(mesh, graph, delta=0.0, eta=eta, angular=angular) * length
+    bend = np.bincount(edge, weights=local_distances(mesh, graph, delta=0.0, eta=eta, angular=angular) * length)
+    cut_weight = np.bincount(edge, weights=np.where(cut, length, 0.0))
+    is_cut = np.bincount(edge, weights=cut) > 0
     area = float(mesh.face_areas.sum())
     r = radius * np.sqrt(area)
     if bend.sum() <= 0 or r <= 0:
         return 0.0
-    midpoints = 0.5 * (mesh.vertices[graph.edge_vertices[:, 0]] + mesh.vertices[graph.edge_vertices[:, 1]])
-    near = cKDTree(midpoints[cut]).sparse_distance_matrix(cKDTree(midpoints), r, output_type="ndarray")
+    ends = graph.edge_vertices[first]
+    midpoints = 0.5 * (mesh.vertices[ends[:, 0]] + mesh.vertices[ends[:, 1]])
+    near = cKDTree(midpoints[is_cut]).sparse_distance_matrix(cKDTree(midpoints), r, output_type="ndarray")
     weight = 1.0 - (near["v"] / r) ** 2
-    density = np.bincount(near["i"], weights=weight * bend[near["j"]], minlength=int(cut.sum()))
+    density = np.bincount(near["i"], weights=weight * bend[near["j"]], minlength=int(is_cut.sum()))
     density /= 0.5 * np.pi * r * r
-    cut_length = length[cut]
+    cut_length = cut_weight[is_cut]
     mean_density = (np.dot(density, cut_length) / cut_length.sum() if cut_length.sum() > 0
                     else density.mean())
     return float(mean_density / (bend.sum() / area))
+
+
+def _mesh_edges(graph: DualGraph) -> tuple[np.ndarray, np.ndarray]:
+    """The mesh edge of every dual pair, numbered in the order of their first pair.
+
+    The faces of a non-manifold fan share one edge; the score treats it as one edge (its pairs'
+    bends summed), so that a fan costs O(its size), not O(size²) kernel neighbours.
+
+    Returns
+    -------
+    edge : (e,) int64 array
+        The edge number of each pair.
+    first : (n_edges,) int64 array
+        The first pair of each edge; on a manifold mesh, ``edge`` and ``first`` are ``arange(e)``.
+    """
+    a, b = graph.edge_vertices.T
+    key = a * np.int64(int(graph.edge_vertices.max(initial=0)) + 1) + b
+    _, first, inverse = np.unique(key, return_index=True, return_inverse=True)
+    order = np.argsort(first)
+    rank = np.empty_like(order)
+    rank[order] = np.arange(len(order))
+    return rank[inverse.ravel()], first[order]
 
 
 def split_disconnected(labels: np.ndarray, graph: DualGraph) -> np.ndarray:

@@ -16,6 +16,7 @@ from multinmf.errors import MeshError
 from multinmf.formats import load_mesh
 from multinmf.formats.ply import write_labelled_ply
 from multinmf.mesh import from_arrays
+from multinmf.metrics import rand_index_error
 
 SPHERE = trimesh.creation.icosphere(4)  # 5120 faces: its text files outgrow the 64 KiB header read
 SPHERE_V, SPHERE_F = np.asarray(SPHERE.vertices), np.asarray(SPHERE.faces)
@@ -152,15 +153,27 @@ def test_corrupt_counts_and_indices_are_refused(tmp_path, name):
 
 def test_extreme_finite_scales_segment_as_scale_one(tmp_path):
     """Cause 4: coordinates x1e300 or x1e-300 are neither degenerate nor overflow: the labels are
-    those of scale 1, without a warning, and outputs keep the original coordinates."""
+    those of scale 1 up to rounding (a table's top and four legs), without a warning, and outputs
+    keep the original coordinates."""
     shape = datasets.make("table", 600)
     labels = {}
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         for scale in (1.0, 1e300, 1e-300):
             V = shape.vertices * scale
-            labels[scale] = segment(V, shape.faces, 3, proxy_faces=300).labels
+            labels[scale] = segment(V, shape.faces, 5, proxy_faces=300).labels
             mesh = from_arrays(V, shape.faces)
             write_labelled_ply(tmp_path / "out.ply", mesh, labels[scale])
             np.testing.assert_allclose(load_mesh(tmp_path / "out.ply").vertices, V, rtol=1e-6)  # float32 at scale 1
-    assert np.array_equal(labels[1e300], labels[1.0]) and np.array_equal(labels[1e-300], labels[1.0])
+    for scale in (1e300, 1e-300):
+        assert rand_index_error(labels[scale], labels[1.0]) < 0.01
+
+
+def test_the_proxy_and_labels_do_not_depend_on_the_scale():
+    """Cause 4 at moderate scales: decimation runs in a fixed box, so any power-of-two scale gives
+    the labels of scale 1 exactly (other factors differ only by rounding)."""
+    shape = datasets.make("starfish", 4000)
+    reference = segment(shape.vertices, shape.faces, 6, progress=False).labels
+    for exponent in (-30, 40):
+        scaled = segment(np.ldexp(shape.vertices, exponent), shape.faces, 6, progress=False).labels
+        assert np.array_equal(scaled, reference), exponent
