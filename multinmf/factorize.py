@@ -9,11 +9,12 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 
-from .affinity import AffinityProblem
+from .affinity import AffinityProblem, degrees
 from .errors import ParameterError
 from .labels import cut_concavity, split_disconnected
-from .nmf import sparse_nmf
+from .nmf import normalize_memberships, sparse_nmf
 from .params import Params
+from .progress import progress_bar
 
 #: ``n_segments="auto"``: k from the largest eigengap of the normalised affinity.
 AUTO_K = "auto"
@@ -27,18 +28,23 @@ class Factorization:
     Attributes
     ----------
     memberships : (k, m) float32 array
-        Columns sum to 1, entries strictly positive.
+        Columns sum to 1, entries strictly positive (``k + 1`` rows when several components
+        share the rank and some get none: see :func:`factorize`).
     basis : (m, k) float32 array or None
         The NMF basis W (None for the spectral method).
     objective : (n_iter + 1,) float64 array
-        NMF objective after initialisation and each iteration (empty for spectral).
+        NMF objective after initialisation and each iteration (empty for spectral); summed over
+        the components factorised apart.
     n_iter : int
+    component_ranks : tuple of int
+        Factors per connected component (in component order) when the mesh has several, else empty.
     """
 
     memberships: np.ndarray
     basis: np.ndarray | None
     objective: np.ndarray
     n_iter: int
+    component_ranks: tuple[int, ...] = ()
 
 
 def check_k(k: Any, n_faces: int) -> int | str:
@@ -71,17 +77,95 @@ def restarts(params: Params) -> list[tuple[str, int]]:
 
 
 def factorize(problem: AffinityProblem, k: int, params: Params) -> Factorization:
-    """Rank-``k`` soft memberships of ``problem`` by sparse NMF or the spectral baseline."""
+    """Rank-``k`` soft memberships of ``problem`` by sparse NMF or the spectral baseline.
+
+    A mesh of several connected components shares the rank among them (:func:`allot_rank`):
+    each component with a share of ``r >= 2`` is factorised alone with rank ``r``, a component
+    with ``r = 1`` is one factor, and the components whose share rounds to zero share one
+    further factor (so up to ``k + 1`` rows; they become regions of their own once regions are
+    split). Small detached pieces (eyes, buttons) then never take factors from the body.
+    """
+    n_components, component = problem.graph.components()
+    if n_components == 1:
+        return _factorize_block(problem.affinity, problem.row_scale, k, params)
+    areas = np.bincount(component, weights=problem.mesh.face_areas, minlength=n_components)
+    ranks = allot_rank(areas, np.bincount(component, minlength=n_components), k)
+    n_rows = int(ranks.sum()) + int((ranks == 0).any())
+    m = len(component)
+    H, W = np.zeros((n_rows, m), np.float32), np.zeros((m, n_rows), np.float32)
+    objectives, n_iter, row = [], 0, 0
+    for c in np.flatnonzero(ranks):
+        faces = np.flatnonzero(component == c)
+        if ranks[c] == 1:
+            H[row, faces] = W[faces, row] = 1.0
+        else:
+            block = problem.affinity[np.ix_(faces, faces)]
+            part = _factorize_block(block, 1.0 / degrees(block), int(ranks[c]), params)
+            H[row:row + ranks[c], faces] = part.memberships
+            if part.basis is not None:
+                W[faces, row:row + ranks[c]] = part.basis
+            objectives.append(part.objective)
+            n_iter = max(n_iter, part.n_iter)
+        row += ranks[c]
+    if row < n_rows:
+        leftover = ranks[component] == 0
+        H[row, leftover] = W[leftover, row] = 1.0
+    return Factorization(normalize_memberships(H), None if params.method == "spectral" else W,
+                         _summed_objective(objectives), n_iter, tuple(int(r) for r in ranks))
+
+
+def allot_rank(areas: np.ndarray, n_faces: np.ndarray, k: int) -> np.ndarray:
+    """Share ``k`` factors among components in proportion to their areas (largest remainder).
+
+    Parameters
+    ----------
+    areas : (c,) float array
+        Surface area of each component.
+    n_faces : (c,) int array
+        Faces of each component: no component gets more factors than faces.
+    k : int
+
+    Returns
+    -------
+    (c,) int64 array
+        Factors per component, summing to ``min(k, n_faces.sum())``; 0 for the components whose
+        share rounds to nothing.
+    """
+    share = k * np.asarray(areas, dtype=np.float64) / max(float(np.sum(areas)), np.finfo(float).tiny)
+    ranks = np.minimum(np.floor(share).astype(np.int64), n_faces)
+    left = min(k, int(np.sum(n_faces))) - int(ranks.sum())
+    for c in np.argsort(ranks - share, kind="stable"):  # largest remainders first
+        if left == 0:
+            break
+        if ranks[c] < n_faces[c]:
+            ranks[c] += 1
+            left -= 1
+    return ranks
+
+
+def _summed_objective(objectives: list[np.ndarray]) -> np.ndarray:
+    """The sum of per-component objective traces, each held at its last value once it stopped."""
+    if not objectives:
+        return np.zeros(0)
+    length = max(len(trace) for trace in objectives)
+    return np.sum([np.pad(trace, (0, length - len(trace)), mode="edge") for trace in objectives], axis=0)
+
+
+def _factorize_block(affinity: np.ndarray, row_scale: np.ndarray, k: int, params: Params) -> Factorization:
+    """Rank-``k`` memberships of one affinity matrix (one connected component or the whole mesh)."""
     if params.method == "spectral":
         from .spectral import spectral_segmentation
 
-        result = spectral_segmentation(problem.affinity, k, seed=params.random_state)
+        result = spectral_segmentation(affinity, k, seed=params.random_state)
         return Factorization(result.memberships, None, np.zeros(0), 0)
     options = {name: getattr(params, name) for name in ("sparsity", "mu", "max_iter", "tol")
                if getattr(params, name) is not None}
-    result = min((sparse_nmf(problem.affinity, k, row_scale=problem.row_scale, symmetric=True,
-                             solver=params.solver, init=init, seed=seed, **options)
-                  for init, seed in restarts(params)), key=lambda r: r.objective[-1])
+    runs = restarts(params)
+    total = None if params.max_iter is None else params.max_iter * len(runs)
+    with progress_bar(total, f"NMF k={k}", params.progress, unit="it") as bar:
+        result = min((sparse_nmf(affinity, k, row_scale=row_scale, symmetric=True, solver=params.solver,
+                                 init=init, seed=seed, on_iteration=bar.update, **options)
+                      for init, seed in runs), key=lambda r: r.objective[-1])
     return Factorization(result.memberships, result.W.astype(np.float32), result.objective, result.n_iter)
 
 

@@ -56,7 +56,7 @@ from __future__ import annotations
 
 import warnings
 from dataclasses import dataclass
-from typing import Literal
+from typing import Callable, Literal
 
 import numpy as np
 import scipy.linalg
@@ -713,6 +713,7 @@ def sparse_nmf(
     max_iter: int = 200,
     tol: float = 1e-3,
     seed: int | None = 0,
+    on_iteration: Callable[[int], object] | None = None,
 ) -> NMFResult:
     """Sparse NMF (SNMF/R) ``S ≈ W H`` of ``S = diag(row_scale) @ A``.
 
@@ -757,6 +758,8 @@ def sparse_nmf(
         Stop when ``|f_prev - f| / f_prev < tol``.
     seed : int or None
         Seed for the initialisation.
+    on_iteration : callable, optional
+        Called with 1 after every outer iteration (e.g. a progress bar's ``update``).
 
     Returns
     -------
@@ -849,6 +852,8 @@ def sparse_nmf(
         f = _objective_from_terms(normS2, WtS, Wt, H, lam, mu_)
         f_prev = obj[-1]
         obj.append(f)
+        if on_iteration is not None:
+            on_iteration(1)
         if abs(f_prev - f) <= tol * max(abs(f_prev), np.finfo(float).tiny):
             converged = True
             break

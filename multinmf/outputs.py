@@ -2,7 +2,8 @@
 and one mesh per segment.
 
 Every writer is atomic (:func:`multinmf.fileio.atomic_open`). Labels and labelled meshes are
-written by :mod:`multinmf.formats` (``.seg``, PLY); :func:`write_outputs` writes a whole
+written by :mod:`multinmf.formats` (``.seg``; the mesh and its parts in the format of the labelled
+mesh's extension: PLY, OBJ, OFF, VTP, VTK or GLB); :func:`write_outputs` writes a whole
 :class:`OutputSet`, for ``segment`` and ``batch`` alike.
 """
 
@@ -20,45 +21,52 @@ from typing import Any
 
 import numpy as np
 
-from .colors import label_colors
 from .fileio import atomic_open, check_output_directory, make_directory, remove_on_commit, staged_outputs
-from .formats import seg
-from .formats.ply import write_labelled_ply, write_ply, written_by_multinmf
+from .formats import (OUTPUT_EXTENSIONS, label_width, labelled_faces, seg, segment_name, write_labelled_mesh,
+                      write_mesh, written_by_multinmf)
 from .mesh import Mesh
 
 
-def part_name(stem: str, label: int, width: int = 2) -> str:
-    """File name of one segment's mesh: ``<stem>_segNN.ply`` (``NN``: ``label`` in ``width`` digits)."""
-    return f"{stem}_seg{label:0{width}d}.ply"
+def part_name(stem: str, label: int, width: int = 2, suffix: str = ".ply") -> str:
+    """File name of one segment's mesh: ``<stem>_segNN<suffix>`` (``NN``: ``label`` in ``width`` digits)."""
+    return f"{stem}_{segment_name(label, width)}{suffix}"
 
 
 def part_names(stem: str) -> re.Pattern[str]:
-    """The names :func:`part_name` gives for ``stem``, whatever the label and width."""
-    return re.compile(re.escape(stem) + r"_seg[0-9]+\.ply")
+    """The names :func:`part_name` gives for ``stem``, whatever the label, width and output format."""
+    suffixes = "|".join(re.escape(suffix) for suffix in OUTPUT_EXTENSIONS)
+    return re.compile(re.escape(stem) + rf"_seg[0-9]+(?i:{suffixes})")
 
 
-def write_segment_meshes(directory: str | os.PathLike, mesh: Mesh, labels: np.ndarray, stem: str) -> list[Path]:
-    """One PLY per segment, ``DIR/<stem>_segNN.ply``, each with only its own vertices.
+def write_segment_meshes(directory: str | os.PathLike, mesh: Mesh, labels: np.ndarray, stem: str,
+                         suffix: str = ".ply") -> list[Path]:
+    """One mesh per segment, ``DIR/<stem>_segNN<suffix>`` in the format of ``suffix``, each with only
+    its own vertices.
 
     The parts appear together (with the other outputs of an enclosing
     :func:`multinmf.fileio.staged_outputs` block). Parts of an earlier run with the same stem
-    (``<stem>_segNN.ply`` written by multinmf) are removed once the new ones are in place, so the
-    directory holds exactly this segmentation's parts. A directory created here is removed again
-    if writing fails or is interrupted.
+    (``<stem>_segNN`` in any output format, written by multinmf) are removed once the new ones are
+    in place, so the directory holds exactly this segmentation's parts. A directory created here
+    is removed again if writing fails or is interrupted.
+
+    Parameters
+    ----------
+    labels : (n_source_faces,) int array
+        Label per file face.
+    suffix : str
+        One of :data:`multinmf.formats.OUTPUT_EXTENSIONS`.
     """
     directory = Path(directory)
-    triangle_labels = np.asarray(labels, dtype=np.int64)[mesh.face_origin]
-    colors = label_colors(int(triangle_labels.max()) + 1)
-    width = max(2, len(str(int(triangle_labels.max()))))
+    triangle_labels, colors = labelled_faces(mesh, labels, directory)
+    width = label_width(triangle_labels)
     written = []
     with staged_outputs():
         make_directory(directory)
         for label in np.unique(triangle_labels):
-            faces = mesh.faces[triangle_labels == label]
-            used, local = np.unique(faces, return_inverse=True)
-            path = directory / part_name(stem, int(label), width)
-            write_ply(path, mesh.vertices[used], local.reshape(-1, 3),
-                      np.broadcast_to(colors[label], (len(faces), 3)), np.full(len(faces), label))
+            inside = triangle_labels == label
+            used, local = np.unique(mesh.faces[inside], return_inverse=True)
+            path = directory / part_name(stem, int(label), width, suffix)
+            write_mesh(path, mesh.vertices[used], local.reshape(-1, 3), colors[inside], triangle_labels[inside])
             written.append(path)
         remove_on_commit(_earlier_parts(directory, stem, written))
     return written
@@ -75,8 +83,9 @@ def check_split_dir(outputs: OutputSet, protected: list[str | os.PathLike]) -> N
     """Refuse, before any work, a ``split_dir`` whose parts could not be written or could replace
     one of the ``protected`` files (the input, every output; see
     :func:`multinmf.fileio.check_output_directory`)."""
-    stem = Path(outputs.ply).stem
-    check_output_directory(outputs.split_dir, part_names(stem), part_name(stem, 0), protected)
+    mesh = Path(outputs.ply)
+    check_output_directory(outputs.split_dir, part_names(mesh.stem), part_name(mesh.stem, 0, suffix=mesh.suffix),
+                           protected)
 
 
 def write_json(path: str | os.PathLike, data: dict[str, Any]) -> None:
@@ -125,7 +134,8 @@ class OutputSet:
     Attributes
     ----------
     ply : Path
-        The labelled, coloured mesh.
+        The labelled, coloured mesh, in the format of its extension (any of
+        :data:`multinmf.formats.OUTPUT_EXTENSIONS`, not only PLY; ``--split-dir`` parts take it too).
     seg : Path, optional
         One label per input face.
     json : Path or "-", optional
@@ -183,13 +193,13 @@ def write_outputs(outputs: OutputSet, mesh: Mesh, result: Any, extra: dict[str, 
         The summary (also written to ``outputs.json`` when given).
     """
     start = time.perf_counter()
-    write_labelled_ply(outputs.ply, mesh, result.labels)
+    write_labelled_mesh(outputs.ply, mesh, result.labels)
     if outputs.seg is not None:
         seg.write_seg(outputs.seg, result.labels)
     if outputs.memberships is not None:
         write_memberships(outputs.memberships, result.memberships)
     if outputs.split_dir is not None:
-        write_segment_meshes(outputs.split_dir, mesh, result.labels, Path(outputs.ply).stem)
+        write_segment_meshes(outputs.split_dir, mesh, result.labels, Path(outputs.ply).stem, Path(outputs.ply).suffix)
     summary = {**result.summary(), **extra, "outputs": outputs.describe()}
     summary["timings"] = {"load": round(load_seconds, 4), **summary["timings"],
                           "write": round(time.perf_counter() - start, 4)}

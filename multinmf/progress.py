@@ -1,10 +1,11 @@
-"""Stage timing and progress bars (on stderr, only when asked for)."""
+"""Stage timing and progress bars (on stderr, only when asked for and stderr is a terminal)."""
 
 from __future__ import annotations
 
+import sys
 import time
 from contextlib import contextmanager
-from typing import Any, Iterator
+from typing import Any, Iterable, Iterator
 
 
 class Timer:
@@ -20,13 +21,21 @@ class Timer:
         self.seconds[name] = self.seconds.get(name, 0.0) + time.perf_counter() - start
 
 
-@contextmanager
-def progress_bar(total: int, desc: str, enabled: bool, unit: str = "rows") -> Iterator[Any]:
-    """A tqdm bar that disappears when done, or a silent stand-in when ``enabled`` is false."""
+def bar(iterable: Iterable | None = None, *, total: int | None = None, desc: str, enabled: bool,
+        unit: str = "it", leave: bool = False, **options: Any) -> Any:
+    """A tqdm bar on stderr, shown only when ``enabled`` and stderr is a terminal (otherwise a
+    silent stand-in that still iterates); it disappears when done unless ``leave``."""
     from tqdm.auto import tqdm
 
-    bar = tqdm(total=total, desc=desc, unit=unit, disable=not enabled, leave=False)
+    return tqdm(iterable, total=total, desc=desc, unit=unit, disable=None if enabled else True, leave=leave,
+                file=sys.stderr, **options)
+
+
+@contextmanager
+def progress_bar(total: int | None, desc: str, enabled: bool, unit: str = "rows") -> Iterator[Any]:
+    """:func:`bar` as a context manager: closed when the block ends."""
+    progress = bar(total=total, desc=desc, enabled=enabled, unit=unit)
     try:
-        yield bar
+        yield progress
     finally:
-        bar.close()
+        progress.close()

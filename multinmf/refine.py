@@ -28,6 +28,7 @@ from .graph import DualGraph, edge_bend
 from .graphcut import alpha_expansion_by_parts
 from .mesh import Mesh
 from .nmf import MEMBERSHIP_EPS, normalize_memberships, sparse_nmf
+from .progress import bar
 
 #: Patch cells are this many proxy edge lengths wide.
 PATCH_CELL_EDGES = 8.0
@@ -269,10 +270,7 @@ def _with_progress(map_patches: Callable, desc: str, enabled: bool) -> Callable:
         return map_patches
 
     def mapped(function, problems):
-        from tqdm.auto import tqdm
-
         problems = list(problems)
-        yield from tqdm(map_patches(function, problems), total=len(problems), desc=desc,
-                        unit="patch", leave=False)
+        yield from bar(map_patches(function, problems), total=len(problems), desc=desc, enabled=True, unit="patch")
 
     return mapped

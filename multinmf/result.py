@@ -37,7 +37,9 @@ class Segmentation:
     params : dict
         Parameters that produced this result (with the seed), for the JSON summary.
     info : dict
-        Facts about the run, e.g. the proxy size and the refinement band at ``multires``.
+        Facts about the run, e.g. the proxy size and the refinement band at ``multires``, and
+        ``fewer_regions`` or ``more_regions``, the reason, when the region count is not
+        ``n_segments``, and ``component_ranks``, the factors given to each connected component.
     """
 
     labels: np.ndarray
@@ -90,6 +92,13 @@ def make_segmentation(mesh: Mesh, labels: np.ndarray, factors: Factorization, k:
     info : dict, optional
     """
     memberships = factors.memberships if memberships is None else memberships
+    n_regions = int(labels.max()) + 1
+    shortfall = fewer_regions_reason(n_regions, k, factors.memberships, params.min_region_fraction)
+    info = {**(info or {}), **({"fewer_regions": shortfall} if shortfall else {})}
+    if factors.component_ranks:
+        info["component_ranks"] = list(factors.component_ranks)
+    if n_regions > k:
+        info["more_regions"] = more_regions_reason(n_regions, k, factors.component_ranks)
     return Segmentation(
         labels=mesh.to_source(labels),
         memberships=np.ascontiguousarray(mesh.to_source(memberships.T).T),
@@ -97,8 +106,38 @@ def make_segmentation(mesh: Mesh, labels: np.ndarray, factors: Factorization, k:
         objective=np.asarray(factors.objective, dtype=np.float64),
         n_iter=int(factors.n_iter),
         n_segments=k,
-        n_regions=int(labels.max()) + 1,
+        n_regions=n_regions,
         timings=timings,
         params={**params.to_json(), "k": k},
-        info=info or {},
+        info=info,
     )
+
+
+def fewer_regions_reason(n_regions: int, k: int, memberships: np.ndarray, min_region_fraction: float) -> str | None:
+    """Why a segmentation into ``k`` parts has only ``n_regions`` regions; None when it has k or more.
+
+    Parameters
+    ----------
+    n_regions, k : int
+    memberships : (k, p) array
+        The factorisation's memberships, on the faces it factorised (the proxy's, at multires).
+    min_region_fraction : float
+        The fraction of the area below which regions were merged into their neighbours.
+    """
+    if n_regions >= k:
+        return None
+    winning = len(np.unique(np.argmax(memberships, axis=0))) if memberships.size else 0
+    if winning < k:
+        return (f"{k - winning} of the {k} factors is the largest membership of no face: the shape "
+                f"offers fewer parts than k at this scale")
+    return (f"every factor won faces, but {k - n_regions} parts were too small (under {min_region_fraction:.1%} "
+            f"of the area, --min-region-fraction) or too thin to keep and were merged into their neighbours")
+
+
+def more_regions_reason(n_regions: int, k: int, component_ranks: tuple[int, ...]) -> str:
+    """Why a segmentation into ``k`` parts has ``n_regions > k`` regions."""
+    unranked = sum(rank == 0 for rank in component_ranks)
+    if unranked:
+        return (f"{unranked} connected components too small for a factor of their own (the rank is "
+                f"shared by area) are regions of their own")
+    return "a factor's region came out in several pieces too large to merge"

@@ -241,15 +241,15 @@ def test_a_directory_made_for_the_parts_is_removed_when_writing_fails(capsys, tm
     from multinmf import outputs
 
     calls = []
-    real_write_ply = outputs.write_ply
+    real_write_mesh = outputs.write_mesh
 
     def fail_on_the_second_part(path, *args):
         calls.append(path)
         if len(calls) == 2:
             raise failure
-        real_write_ply(path, *args)
+        real_write_mesh(path, *args)
 
-    monkeypatch.setattr(outputs, "write_ply", fail_on_the_second_part)
+    monkeypatch.setattr(outputs, "write_mesh", fail_on_the_second_part)
     result, _ = run(capsys, "segment", mesh, *FAST, "-o", tmp_path / "o.ply", "--split-dir", tmp_path / "new" / "sub")
     assert result == code and len(calls) == 2
     assert names(tmp_path) == {mesh.name}, "a part, a temporary file or the new directory was left"

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import numpy as np
 import pytest
 import trimesh
@@ -10,6 +11,8 @@ from sklearn.base import clone
 
 from multinmf import NMFSegmenter, SegmentationSolver, datasets, segment, segment_many
 from multinmf.errors import MemoryBudgetError, ParameterError
+from multinmf.cli import main
+from multinmf.formats.off import write_off
 from multinmf.metrics import compare
 
 SHAPES = ("starfish", "table", "hand")
@@ -188,3 +191,15 @@ def test_docstring_examples_run():
     for module in (multinmf, multinmf.api):
         result = doctest.testmod(module)
         assert result.attempted > 0 and result.failed == 0, module
+
+
+def test_fewer_regions_than_k_say_why(tmp_path, capsys):
+    shape = datasets.make("table", 600)
+    result = segment(shape.vertices, shape.faces, 12, progress=False)
+    assert result.n_regions < 12 and "merged" in result.summary()["fewer_regions"]
+    assert "fewer_regions" not in segment(shape.vertices, shape.faces, 5, progress=False).summary()
+    mesh = tmp_path / "table.off"
+    write_off(mesh, shape.vertices, shape.faces)
+    assert main(["segment", str(mesh), "-k", "12", "-o", str(tmp_path / "o.ply"), "--json", str(tmp_path / "o.json")]) == 0
+    assert "warning: k=12 gave fewer regions" in capsys.readouterr().err
+    assert json.loads((tmp_path / "o.json").read_text())["fewer_regions"]

@@ -28,7 +28,7 @@ import time
 from pathlib import Path, PurePosixPath
 from typing import Any, Callable, Sequence
 
-from .. import __version__
+from .. import __version__, progress
 from ..cluster import (CONNECT_TIMEOUT, calm_local_worker, connect_scheduler, dashboard_message, dask_quiet,
                        start_local_cluster)
 from ..errors import MultinmfError, ParameterError, failure_message
@@ -278,14 +278,12 @@ def run_batch(inputs: Sequence[str], out: Path, ks: Sequence[int | str], params:
         log(f"nothing to do; manifest {out / MANIFEST}")
         return EXIT_OK
 
-    from tqdm import tqdm
-
     cluster_start = time.perf_counter()
     with dask_quiet(quiet):
         client, cluster, header["cluster"] = _connect(scheduler, security, workers, len(todo), log, connect_timeout)
         timings["cluster_start"] = time.perf_counter() - cluster_start
-        bar = tqdm(total=len(items), initial=len(items) - len(todo), desc="meshes", unit="mesh",
-                   file=sys.stderr, disable=quiet, dynamic_ncols=True)
+        bar = progress.bar(total=len(items), initial=len(items) - len(todo), desc="meshes", unit="mesh",
+                           enabled=not quiet, leave=True, dynamic_ncols=True)
         run_start = time.perf_counter()
         try:
             if cluster is not None:

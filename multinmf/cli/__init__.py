@@ -22,10 +22,10 @@ from typing import Iterator, NoReturn, Sequence
 
 from .. import __version__
 from ..errors import MultinmfError
-from . import cmd_batch, cmd_compare, cmd_evaluate, cmd_generate, cmd_segment
+from . import cmd_batch, cmd_compare, cmd_evaluate, cmd_generate, cmd_render, cmd_segment, cmd_view
 
 EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_INTERRUPTED, EXIT_TERMINATED = 0, 1, 2, 130, 143
-COMMANDS = (cmd_segment, cmd_generate, cmd_compare, cmd_evaluate, cmd_batch)
+COMMANDS = (cmd_segment, cmd_generate, cmd_compare, cmd_evaluate, cmd_batch, cmd_render, cmd_view)
 
 
 class Terminated(KeyboardInterrupt):

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import sys
 from pathlib import Path
 from typing import Any
 
@@ -53,8 +52,7 @@ def _prepare_out(out: Path, tables: list[Path]) -> None:
 def run(args: argparse.Namespace) -> int:
     """Run ``multinmf evaluate``: 0 when every model was scored, 1 when any failed (the tables
     are written in both cases, the failed models listed with their error)."""
-    from tqdm.auto import tqdm
-
+    from ..progress import bar
     from ..evaluate import discover, evaluate_models, segmenter, summarise, write_per_model
     from ..fileio import atomic_open
 
@@ -62,10 +60,10 @@ def run(args: argparse.Namespace) -> int:
     params = pipeline_params(args)
     per_model, summary_md = args.out / "per_model.tsv", args.out / "summary.md"
     _prepare_out(args.out, [per_model, summary_md])
-    run_model = segmenter(args.k, **{**params, "progress": False})
+    run_model = segmenter(args.k, **params)  # its bars (distances, NMF k=…) show the model's progress per k
     cache = Path(os.environ.get("MULTINMF_CACHE", Path.home() / ".cache" / "multinmf"))
-    progress = tqdm(models, desc="models", unit="model", disable=args.quiet, file=sys.stderr)
-    rows, human = evaluate_models(progress, run_model, cache)
+    rows, human = evaluate_models(bar(models, desc="models", enabled=not args.quiet, unit="model", leave=True),
+                                  run_model, cache)
     summary = summarise(rows, human, title(args.k, params), chosen_k=args.k == "auto")
     write_per_model(per_model, rows)
     with atomic_open(summary_md) as handle:

@@ -16,7 +16,9 @@ def add_parser(commands: Any) -> argparse.ArgumentParser:
     gen.add_argument("shape", choices=list(SHAPES))
     gen.add_argument("--faces", type=positive_int, default=DEFAULT_FACES,
                      help=f"face count (default {DEFAULT_FACES})")
-    gen.add_argument("-o", "--output", type=Path, required=True, help="mesh to write (.off)")
+    gen.add_argument("-o", "--output", type=Path, required=True,
+                     help="mesh to write, without labels, in the format of its extension (.off, .ply, .obj, "
+                          ".vtp, .vtk, .glb)")
     gen.add_argument("--seg", type=Path, help="write the true part of every face (.seg)")
     return gen
 
@@ -24,12 +26,13 @@ def add_parser(commands: Any) -> argparse.ArgumentParser:
 def run(args: argparse.Namespace) -> int:
     from ..datasets import make
     from ..fileio import check_output_paths
-    from ..formats.off import write_off
+    from ..formats import check_output_format, write_mesh
     from ..formats.seg import write_seg
 
     check_output_paths([path for path in (args.output, args.seg) if path is not None])
+    check_output_format(args.output)
     shape = make(args.shape, n_faces=args.faces)
-    write_off(args.output, shape.vertices, shape.faces)
+    write_mesh(args.output, shape.vertices, shape.faces)
     if args.seg is not None:
         write_seg(args.seg, shape.labels)
     print(f"{args.output}: {args.shape} with {len(shape.faces)} faces, {shape.n_parts} parts", file=sys.stderr)

@@ -20,7 +20,11 @@ def add_parser(commands: Any) -> argparse.ArgumentParser:
     seg.add_argument("input", type=Path, help="mesh file (OFF, PLY, OBJ, STL, GLB)")
     seg.add_argument("-k", "--n-segments", dest="k", type=k_values, required=True,
                      help="number of segments, a list such as 4,6,8 (one output set per k), or auto")
-    seg.add_argument("-o", "--output", type=Path, required=True, help="coloured PLY to write")
+    seg.add_argument("-o", "--output", type=Path, required=True,
+                     help="coloured, labelled mesh to write, in the format of its extension: .ply (face "
+                          "property 'label'), .obj ('g segNN' groups), .off (colours only), .vtp or .vtk "
+                          "(cell array 'label'), .glb (vertex attribute '_LABEL'); --split-dir parts take "
+                          "the same format")
     seg.add_argument("--seg", type=Path, help="write labels, one per input face (.seg)")
     seg.add_argument("--json", help="write a JSON summary ('-' for stdout)")
     seg.add_argument("--memberships", type=Path, help="write soft memberships (k x faces float32 .npy)")
@@ -43,10 +47,12 @@ def _output_sets(args: argparse.Namespace) -> list[OutputSet]:
 
 def _check_outputs(args: argparse.Namespace, output_sets: list[OutputSet]) -> None:
     from ..fileio import check_output_paths
+    from ..formats import check_output_format
     from ..outputs import check_split_dir
 
     files = [path for outputs in output_sets for path in outputs.files()]
     check_output_paths(files, args.input)
+    check_output_format(args.output)
     for outputs in output_sets:
         if outputs.split_dir is not None:
             check_split_dir(outputs, [args.input, *files])
@@ -101,6 +107,8 @@ def run(args: argparse.Namespace) -> int:
         for result, outputs in zip(results, output_sets):
             write_outputs(outputs, mesh, result, run_info, load_seconds)
             log(f"k={result.n_segments}: {result.n_regions} regions -> {outputs.ply}")
+            if "fewer_regions" in result.info:
+                log(f"warning: k={result.n_segments} gave fewer regions: {result.info['fewer_regions']}")
     log(f"done in {time.perf_counter() - start:.2f} s")
     return 0
 

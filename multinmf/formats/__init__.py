@@ -6,6 +6,10 @@ STL, GLB and glTF go through trimesh (:mod:`.via_trimesh`). Header counts are ch
 file size and the face limit before the body is read; then only the declared elements are read,
 and more than 4 KiB after them is refused unread (:mod:`._extent`), so that memory follows the
 header, never the file size.
+
+Meshes are written, atomically, in the format of their extension (:data:`OUTPUT_EXTENSIONS`):
+PLY, OBJ, OFF, VTK XML PolyData (:mod:`.vtk`), legacy VTK and GLB, with a colour and, where the
+format has room for it, a label per face (:func:`write_labelled_mesh`).
 """
 
 from __future__ import annotations
@@ -17,18 +21,27 @@ from typing import IO, Any
 
 import numpy as np
 
-from ..errors import MeshError
+from ..errors import MeshError, ParameterError
 from ..mesh import Mesh, from_arrays
-from . import obj, off, ply, via_trimesh
+from . import obj, off, ply, via_trimesh, vtk
 from ._polygons import MAX_HEADER_BYTES, from_polygons
+from ._writing import begins_with, label_width, labelled_faces, segment_name
 
 __all__ = [
     "MESH_EXTENSIONS",
     "NATIVE_EXTENSIONS",
+    "OUTPUT_EXTENSIONS",
     "TRIMESH_EXTENSIONS",
     "as_mesh",
+    "check_output_format",
     "declared_face_count",
+    "label_width",
+    "labelled_faces",
     "load_mesh",
+    "segment_name",
+    "write_labelled_mesh",
+    "write_mesh",
+    "written_by_multinmf",
 ]
 
 #: File extensions read by multinmf's own readers (face order preserved exactly).
@@ -43,6 +56,87 @@ _READERS = {".off": off.read_off, ".ply": ply.read_ply, ".obj": obj.read_obj}
 #: Header counts per suffix: ``(head, handle, size, name) -> (vertices, faces, minimum size) or None``.
 _DECLARED_COUNTS = {".off": off.declared_counts, ".ply": ply.declared_counts, ".obj": obj.declared_counts,
                     ".stl": via_trimesh.declared_stl_counts}
+
+
+def _write_off(path: str | os.PathLike, vertices: np.ndarray, faces: np.ndarray, colors: np.ndarray | None,
+               labels: np.ndarray | None) -> None:
+    off.write_off(path, vertices, faces, colors)  # OFF has no face attribute for the labels
+
+
+#: Writer per output suffix: ``(path, vertices, faces, colors, labels)`` (see :mod:`._writing`).
+_WRITERS = {".ply": ply.write_ply, ".obj": obj.write_obj, ".off": _write_off, ".vtp": vtk.write_vtp,
+            ".vtk": vtk.write_vtk, ".glb": via_trimesh.write_glb}
+#: File extensions :func:`write_mesh` writes, each in its own format.
+OUTPUT_EXTENSIONS = tuple(_WRITERS)
+#: How the files multinmf writes begin, per suffix (a GLB is recognised by its ``asset.generator``).
+_SIGNATURES = {".ply": ply.SIGNATURE, ".obj": obj.SIGNATURE, ".off": off.SIGNATURE, ".vtp": vtk.VTP_SIGNATURE,
+               ".vtk": vtk.VTK_SIGNATURE}
+
+
+def check_output_format(path: str | os.PathLike) -> None:
+    """Refuse, before any work, an output mesh whose extension names no format :func:`write_mesh` writes.
+
+    Raises
+    ------
+    ParameterError
+        Naming the file, its extension and the known ones.
+    """
+    suffix = Path(path).suffix.lower()
+    if suffix not in _WRITERS:
+        known = ", ".join(OUTPUT_EXTENSIONS)
+        raise ParameterError(f"{path}: cannot write mesh format {suffix or '(no extension)'!r} (known: {known})")
+
+
+def write_mesh(path: str | os.PathLike, vertices: np.ndarray, faces: np.ndarray, colors: np.ndarray | None = None,
+               labels: np.ndarray | None = None) -> None:
+    """Write a triangle mesh atomically in the format of ``path``'s extension.
+
+    Parameters
+    ----------
+    path : str or path-like
+        Its extension (any case) is one of :data:`OUTPUT_EXTENSIONS`.
+    vertices : (n, 3) float array
+    faces : (m, 3) int array
+    colors : (m, 3) uint8 array, optional
+        RGB per face: PLY ``red green blue``, OBJ vertex colours (of each vertex's first face),
+        OFF ``3 a b c r g b``, VTP/VTK ``colors`` cell array, GLB ``COLOR_0``.
+    labels : (m,) int array, optional
+        Label per face: PLY ``label`` property, OBJ ``g segNN`` groups, VTP/VTK ``label`` cell
+        array, GLB ``_LABEL`` vertex attribute; OFF has no room for them.
+
+    Raises
+    ------
+    ParameterError
+        An unknown extension (:func:`check_output_format`).
+    MultinmfError
+        The file cannot be written.
+    """
+    check_output_format(path)
+    _WRITERS[Path(path).suffix.lower()](path, vertices, faces, colors, labels)
+
+
+def write_labelled_mesh(path: str | os.PathLike, mesh: Mesh, labels: np.ndarray) -> None:
+    """Write the triangles of ``mesh`` coloured and labelled by segment, in the format of ``path``.
+
+    Parameters
+    ----------
+    path : str or path-like
+        See :func:`write_mesh`.
+    mesh : Mesh
+    labels : (n_source_faces,) int array
+        Label per file face; the triangles of one polygon share it (``labels[mesh.face_origin]``).
+    """
+    triangle_labels, colors = labelled_faces(mesh, labels, path)
+    write_mesh(path, mesh.vertices, mesh.faces, colors, triangle_labels)
+
+
+def written_by_multinmf(path: str | os.PathLike) -> bool:
+    """True for a regular file that begins as :func:`write_mesh` writes files of its extension."""
+    suffix = Path(path).suffix.lower()
+    if suffix == ".glb":
+        return via_trimesh.glb_written_by_multinmf(path)
+    signature = _SIGNATURES.get(suffix)
+    return signature is not None and begins_with(path, signature)
 
 
 def as_mesh(mesh_or_vertices: Any, faces: Any = None) -> Mesh:

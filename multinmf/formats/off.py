@@ -1,4 +1,5 @@
-"""OFF files: the ASCII reader (polygons of any size, comments) and the triangle writer."""
+"""OFF files: the ASCII reader (polygons of any size, comments) and the triangle writer (a colour per
+face)."""
 
 from __future__ import annotations
 
@@ -12,6 +13,10 @@ from ..errors import MeshError
 from ..fileio import atomic_open
 from ._extent import check_trailing, data_end
 from ._polygons import group_polygons, tokens_as_numbers, uniform_faces
+from ._writing import MARKER, text_rows
+
+#: How every OFF written by :func:`write_off` begins.
+SIGNATURE = f"OFF\n# {MARKER}\n".encode("ascii")
 
 
 def _data_lines(text: str) -> list[str]:
@@ -160,9 +165,27 @@ def _parse_vertex_lines(lines: list[str], name: str) -> np.ndarray:
     return np.array(rows, dtype=np.float64).reshape(len(rows), 3)
 
 
-def write_off(path: str | os.PathLike, vertices: np.ndarray, faces: np.ndarray) -> None:
-    """Write a triangle mesh as ASCII OFF (vertices (n, 3) float, faces (m, 3) int)."""
+def write_off(path: str | os.PathLike, vertices: np.ndarray, faces: np.ndarray,
+              colors: np.ndarray | None = None) -> None:
+    """ASCII OFF of a triangle mesh: ``3 a b c`` per face, ``3 a b c r g b`` (0-255) with ``colors``.
+
+    OFF has no other face attribute: a segmentation's labels show only through their colours.
+
+    Parameters
+    ----------
+    path : str or path-like
+        Written atomically (:func:`multinmf.fileio.atomic_open`).
+    vertices : (n, 3) float array
+        Written with 9 significant digits (what float32 holds).
+    faces : (m, 3) int array
+    colors : (m, 3) uint8 array, optional
+    """
+    vertices = np.asarray(vertices, dtype=np.float64)
+    faces = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
     with atomic_open(path) as handle:
-        handle.write(f"OFF\n{len(vertices)} {len(faces)} 0\n")
-        np.savetxt(handle, vertices, fmt="%.9g")
-        np.savetxt(handle, np.column_stack([np.full(len(faces), 3), faces]), fmt="%d")
+        handle.write(f"{SIGNATURE.decode('ascii')}{len(vertices)} {len(faces)} 0\n")
+        handle.write(text_rows("%.9g %.9g %.9g\n", vertices))
+        if colors is None:
+            handle.write(text_rows("3 %d %d %d\n", faces))
+        else:
+            handle.write(text_rows("3 %d %d %d %d %d %d\n", np.column_stack([faces, colors])))

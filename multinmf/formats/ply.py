@@ -1,21 +1,21 @@
-"""PLY files: the header parser, the ASCII and binary readers, and the labelled binary writer."""
+"""PLY files: the header parser, the ASCII and binary readers, and the binary writer (colour and
+``label`` per face)."""
 
 from __future__ import annotations
 
 import os
 import struct
 from dataclasses import dataclass
-from pathlib import Path
 from typing import IO
 
 import numpy as np
 
-from ..colors import label_colors
 from ..errors import MeshError
 from ..fileio import atomic_open
 from ..mesh import Mesh, non_integer
 from ._extent import CHUNK_BYTES, check_trailing, data_end
 from ._polygons import MAX_HEADER_BYTES, group_polygons, tokens_as_numbers, uniform_faces
+from ._writing import MARKER, begins_with, fits_float32, labelled_faces
 
 #: struct's byte order character per numpy byte order (``|`` for one-byte types).
 _STRUCT_ORDER = {"<": "<", ">": ">", "=": "=", "|": "<"}
@@ -346,29 +346,22 @@ def write_labelled_ply(path: str | os.PathLike, mesh: Mesh, labels: np.ndarray) 
     labels : (n_source_faces,) int array
         Label per source face.
     """
-    triangle_labels = np.asarray(labels, dtype=np.int64)[mesh.face_origin]
-    colors = label_colors(int(triangle_labels.max()) + 1)[triangle_labels]
+    triangle_labels, colors = labelled_faces(mesh, labels, path)
     write_ply(path, mesh.vertices, mesh.faces, colors, triangle_labels)
 
 
 #: How every PLY written by :func:`write_ply` begins.
-SIGNATURE = b"ply\nformat binary_little_endian 1.0\ncomment written by multinmf\n"
+SIGNATURE = f"ply\nformat binary_little_endian 1.0\ncomment {MARKER}\n".encode("ascii")
 
 
 def written_by_multinmf(path: str | os.PathLike) -> bool:
     """True for a regular file that begins as :func:`write_ply` writes."""
-    path = Path(path)
-    try:
-        if not path.is_file():  # never open a FIFO (it would block) or a device
-            return False
-        with open(path, "rb") as handle:
-            return handle.read(len(SIGNATURE)) == SIGNATURE
-    except OSError:
-        return False
+    return begins_with(path, SIGNATURE)
 
 
-def write_ply(path, vertices, faces, colors, labels) -> None:
-    """Binary little-endian PLY of a triangle mesh with a colour and a label per face.
+def write_ply(path: str | os.PathLike, vertices: np.ndarray, faces: np.ndarray, colors: np.ndarray | None = None,
+              labels: np.ndarray | None = None) -> None:
+    """Binary little-endian PLY of a triangle mesh, with a colour and a label per face when given.
 
     Parameters
     ----------
@@ -377,30 +370,88 @@ def write_ply(path, vertices, faces, colors, labels) -> None:
     vertices : (n, 3) float array
         Stored as float32, or as float64 where float32 would turn coordinates into infinities or zeros.
     faces : (m, 3) int array
-    colors : (m, 3) uint8 array
+    colors : (m, 3) uint8 array, optional
         ``red green blue`` per face.
-    labels : (m,) int array
+    labels : (m,) int array, optional
         ``label`` per face.
     """
     vertices = np.asarray(vertices, dtype=np.float64)
-    kind, dtype = ("float", "<f4") if _fits_float32(vertices) else ("double", "<f8")
+    kind, dtype = ("float", "<f4") if fits_float32(vertices) else ("double", "<f8")
+    fields = [("n", "u1"), ("v", "<i4", (3,))]
+    properties = "property list uchar int vertex_indices\n"
+    if colors is not None:
+        fields.append(("rgb", "u1", (3,)))
+        properties += "property uchar red\nproperty uchar green\nproperty uchar blue\n"
+    if labels is not None:
+        fields.append(("label", "<i4"))
+        properties += "property int label\n"
     header = SIGNATURE.decode("ascii") + (
         f"element vertex {len(vertices)}\nproperty {kind} x\nproperty {kind} y\nproperty {kind} z\n"
-        f"element face {len(faces)}\nproperty list uchar int vertex_indices\n"
-        "property uchar red\nproperty uchar green\nproperty uchar blue\nproperty int label\n"
-        "end_header\n"
+        f"element face {len(faces)}\n{properties}end_header\n"
     )
-    face_dtype = np.dtype([("n", "u1"), ("v", "<i4", (3,)), ("rgb", "u1", (3,)), ("label", "<i4")])
-    table = np.empty(len(faces), dtype=face_dtype)
-    table["n"], table["v"], table["rgb"], table["label"] = 3, faces, colors, labels
+    table = np.empty(len(faces), dtype=np.dtype(fields))
+    table["n"], table["v"] = 3, faces
+    if colors is not None:
+        table["rgb"] = colors
+    if labels is not None:
+        table["label"] = labels
     with atomic_open(path, "wb") as handle:
         handle.write(header.encode("ascii"))
         handle.write(vertices.astype(dtype).tobytes())
         handle.write(table.tobytes())
 
 
-def _fits_float32(values: np.ndarray) -> bool:
-    """Whether every value is 0 or of a magnitude float32 holds as a normal number."""
-    magnitude = np.abs(values[values != 0])
-    info = np.finfo(np.float32)
-    return not len(magnitude) or bool(magnitude.max() <= info.max and magnitude.min() >= info.tiny)
+def read_face_labels(path: str | os.PathLike) -> np.ndarray | None:
+    """The ``label`` property of every face of a binary PLY file of triangles, as :func:`write_ply`
+    writes it (the output of ``multinmf segment``).
+
+    Returns
+    -------
+    (m,) int64 array or None
+        One label per face of the file, in the file's order; None when its faces have no ``label``.
+
+    Raises
+    ------
+    MeshError
+        The file cannot be read, is ASCII PLY, its faces are not all triangles, or a label is
+        not an integer.
+    """
+    name = str(path)
+    try:
+        with open(path, "rb") as handle:
+            fmt, elements, offset = _parse_ply_header(handle.read(MAX_HEADER_BYTES), name)
+            faces = next((e for e in elements if e.name == "face"), None)
+            if faces is None or "label" not in [p[0] for p in faces.properties]:
+                return None
+            if fmt == "ascii":
+                raise MeshError(f"{name}: face labels are read from binary PLY files only "
+                                "(as 'multinmf segment' writes them)")
+            order = "<" if fmt.endswith("little_endian") else ">"
+            offset += sum(_scalar_record(e, order, name).itemsize * e.count for e in elements[:elements.index(faces)])
+            records = _triangle_record(faces, order, name)
+            table = np.frombuffer(_read_at(handle, offset, records.itemsize * faces.count, name), records, faces.count)
+    except OSError as err:
+        raise MeshError(f"{name}: cannot read file ({err.strerror or err})") from None
+    if np.any(table["n"] != 3):
+        raise MeshError(f"{name}: face {int(np.argmax(table['n'] != 3))} is not a triangle; "
+                        "face labels are read from PLY files of triangles only")
+    labels = table["label"]
+    if labels.dtype.kind == "f" and non_integer(labels).any():
+        raise MeshError(f"{name}: the label of face {int(np.argmax(non_integer(labels)))} is not an integer")
+    return labels.astype(np.int64)
+
+
+def _scalar_record(element: _PlyElement, order: str, name: str) -> np.dtype:
+    """The record of a binary PLY element without list properties."""
+    if any(p[2] is not None for p in element.properties):
+        raise MeshError(f"{name}: PLY element {element.name!r} has list properties; not supported")
+    return np.dtype([(p[0], order + p[1]) for p in element.properties])
+
+
+def _triangle_record(faces: _PlyElement, order: str, name: str) -> np.dtype:
+    """The record of a binary PLY face element whose faces are triangles: ``n``, ``i`` (3,), then
+    the face's scalar properties by name."""
+    (_, index_type, count_type), rest = faces.properties[0], faces.properties[1:]
+    if _face_list_property(faces, name) != 0 or any(p[2] is not None for p in rest):
+        raise MeshError(f"{name}: PLY face lists must come first in the face element, and only one")
+    return np.dtype([("n", order + count_type), ("i", order + index_type, (3,))] + [(p[0], order + p[1]) for p in rest])
