@@ -1,4 +1,4 @@
-# multinmf: make demo | make test | make segment MESH=path K=5 | make install | make timing | make bench | make evaluate | make experiments
+# multinmf: make demo | make test | make segment MESH=path K=5 | make install | make gallery | make timing | make bench | make evaluate | make experiments
 PYTHON ?= python3
 VENV ?= .venv
 BIN := $(VENV)/bin
@@ -8,7 +8,7 @@ OUT ?= out
 MESH ?=
 K ?= 5
 
-.PHONY: install test demo segment timing bench evaluate experiments clean
+.PHONY: install test demo segment gallery timing bench evaluate experiments clean
 
 $(BIN)/multinmf: pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -25,15 +25,18 @@ demo: install
 	mkdir -p $(OUT)
 	$(BIN)/multinmf generate starfish --faces 3000 -o $(OUT)/starfish.off --seg $(OUT)/starfish_truth.seg
 	$(BIN)/multinmf segment $(OUT)/starfish.off -k 6 -o $(OUT)/starfish_segmented.ply \
-		--seg $(OUT)/starfish.seg --json $(OUT)/starfish.json
+		--seg $(OUT)/starfish.seg --json $(OUT)/starfish.json --png $(OUT)/starfish.png --html $(OUT)/starfish.html
 	$(BIN)/multinmf compare $(OUT)/starfish.off $(OUT)/starfish.seg $(OUT)/starfish_truth.seg
-	@echo "demo outputs in $(OUT)/: starfish_segmented.ply (open in MeshLab), starfish.seg, starfish.json"
+	@echo "demo outputs in $(OUT)/: starfish.png (a picture), starfish.html (open in a browser), starfish_segmented.ply (MeshLab, Blender, ParaView), starfish.seg, starfish.json"
 
 segment: install
 	@test -n "$(MESH)" || (echo "usage: make segment MESH=path/to/mesh.off K=5" >&2; exit 2)
 	mkdir -p $(OUT)
 	$(BIN)/multinmf segment "$(MESH)" -k $(K) -o $(OUT)/$(basename $(notdir $(MESH)))_k$(K).ply \
 		--seg $(OUT)/$(basename $(notdir $(MESH)))_k$(K).seg --json $(OUT)/$(basename $(notdir $(MESH)))_k$(K).json
+
+gallery: install
+	$(BIN)/python experiments/gallery.py
 
 timing: install
 	$(BIN)/python experiments/timing_table.py

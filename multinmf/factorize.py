@@ -131,7 +131,8 @@ def allot_rank(areas: np.ndarray, n_faces: np.ndarray, k: int) -> np.ndarray:
         Factors per component, summing to ``min(k, n_faces.sum())``; 0 for the components whose
         share rounds to nothing.
     """
-    share = k * np.asarray(areas, dtype=np.float64) / max(float(np.sum(areas)), np.finfo(float).tiny)
+    areas = np.asarray(areas, dtype=np.float64)
+    share = k * areas / max(float(areas.sum()), np.finfo(float).tiny)
     ranks = np.minimum(np.floor(share).astype(np.int64), n_faces)
     left = min(k, int(np.sum(n_faces))) - int(ranks.sum())
     for c in np.argsort(ranks - share, kind="stable"):  # largest remainders first
@@ -140,6 +141,11 @@ def allot_rank(areas: np.ndarray, n_faces: np.ndarray, k: int) -> np.ndarray:
         if ranks[c] < n_faces[c]:
             ranks[c] += 1
             left -= 1
+    while left > 0:  # components at their face count: the rest go where the area per factor is largest
+        room = ranks < n_faces
+        c = int(np.argmax(np.where(room, areas / (ranks + 1), -np.inf)))
+        ranks[c] += 1
+        left -= 1
     return ranks
 
 

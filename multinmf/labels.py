@@ -12,7 +12,7 @@ import heapq
 
 import numpy as np
 import scipy.sparse as sp
-from scipy.sparse.csgraph import connected_components
+from scipy.sparse.csgraph import connected_components, dijkstra
 from scipy.spatial import cKDTree
 
 from .graph import ETA, DualGraph, local_distances, shared_edge_lengths
@@ -280,6 +280,88 @@ def _dense(labels: np.ndarray) -> tuple[np.ndarray, int]:
         return new_id[labels], int(new_id[-1]) + 1
     uniques, dense = np.unique(labels, return_inverse=True)
     return dense.ravel().astype(np.int64), len(uniques)
+
+
+#: :func:`snap_to_creases`: edges sharper than this many degrees are creases ...
+CREASE_ANGLE = 30.0
+#: ... and a mesh is made of crease-bounded patches when its largest patch holds at most this
+#: fraction of the area (CAD parts: 0.16-0.34 on the shared benchmark's mechanical models and
+#: 0.26 on the fandisk; scans and figures: 0.71 and more, a smooth surface being one patch).
+MAX_PATCH_FRACTION = 0.5
+
+
+def crease_patches(mesh: Mesh, graph: DualGraph, angle: float = CREASE_ANGLE) -> tuple[int, np.ndarray, np.ndarray]:
+    """Connected pieces of the surface between creases (edges sharper than ``angle`` degrees).
+
+    Returns
+    -------
+    count : int
+    patch : (m,) int array
+        The patch of every face.
+    smooth : (e,) bool array
+        The dual-graph pairs inside a patch (not across a crease).
+    """
+    i, j = graph.pairs.T
+    normals = mesh.normalized.face_normals
+    smooth = np.einsum("ij,ij->i", normals[i], normals[j]) > np.cos(np.radians(angle))
+    adjacency = sp.coo_matrix((np.ones(int(smooth.sum()), dtype=np.int8), (i[smooth], j[smooth])),
+                              shape=(mesh.n_faces, mesh.n_faces))
+    count, patch = connected_components(adjacency, directed=False)
+    return count, patch, smooth
+
+
+def snap_to_creases(labels: np.ndarray, mesh: Mesh, graph: DualGraph, reach: float) -> np.ndarray:
+    """On a mesh made of patches between sharp creases, move boundaries that run beside a crease
+    onto it.
+
+    A label's part of a patch that lies wholly within ``reach`` of the patch's creases (a sliver
+    left by the projection beside the crease where the cut belongs) takes the patch's majority
+    label. Parts reaching further into a patch are real cuts and stay: a patch may hold a smooth
+    concave fillet, which the minima rule cuts. Nothing changes on a mesh whose largest crease
+    patch holds more than :data:`MAX_PATCH_FRACTION` of the area (scans, figures: one smooth
+    surface), nor when snapping would lose more than one label.
+
+    Parameters
+    ----------
+    labels : (m,) int array
+    mesh, graph : Mesh, DualGraph
+    reach : float
+        Length (mesh units): how far from a crease a sliver may reach, e.g. the refinement band.
+
+    Returns
+    -------
+    (m,) int64 array
+    """
+    labels = np.asarray(labels, dtype=np.int64)
+    n_patches, patch, smooth = crease_patches(mesh, graph)
+    area = mesh.face_areas
+    if n_patches < 2 or np.bincount(patch, weights=area).max() > MAX_PATCH_FRACTION * area.sum():
+        return labels
+    dense, n_labels = _dense(labels)
+    votes = sp.coo_matrix((area, (patch, dense)), shape=(n_patches, n_labels)).toarray()
+    majority = np.argmax(votes, axis=1)[patch]
+    far = _distance_from_creases(mesh, graph, smooth, reach) > reach
+    piece = patch * np.int64(n_labels) + dense
+    reaches_far = np.zeros(n_patches * n_labels, dtype=bool)
+    reaches_far[piece[far]] = True
+    sliver = ~reaches_far[piece] & (dense != majority)
+    snapped = np.where(sliver, majority, dense)
+    if len(np.unique(snapped)) < n_labels - 1:
+        return labels
+    return np.unique(labels)[snapped]
+
+
+def _distance_from_creases(mesh: Mesh, graph: DualGraph, smooth: np.ndarray, limit: float) -> np.ndarray:
+    """(m,) distance of every face's centroid from the nearest crease, along the faces (inf past ``limit``)."""
+    i, j = graph.pairs[smooth].T
+    on_crease = np.zeros(mesh.n_faces, dtype=bool)
+    on_crease[graph.pairs[~smooth].ravel()] = True
+    c = mesh.face_centroids
+    step = np.linalg.norm(c[i] - c[j], axis=1) + np.finfo(float).tiny  # scipy drops zero weights
+    adjacency = sp.coo_matrix((step, (i, j)), shape=(mesh.n_faces, mesh.n_faces)).tocsr()
+    if not on_crease.any():
+        return np.full(mesh.n_faces, np.inf)
+    return dijkstra(adjacency, directed=False, indices=np.flatnonzero(on_crease), min_only=True, limit=limit)
 
 
 def finalize_labels(

@@ -340,3 +340,78 @@ def compare(
         "gce_faces": gce_f,
         "lce_faces": lce_f,
     }
+
+
+# --------------------------------------------------------------------------- boundary quality
+#
+# Figures of one segmentation's boundaries (not comparisons): how much of the boundary lies on
+# sharp creases, and how jagged it is.
+
+
+def crease_fraction(V: npt.ArrayLike, F: npt.ArrayLike, labels: npt.ArrayLike, angle: float = 30.0) -> float:
+    """Fraction of the boundary length on edges with a dihedral angle above ``angle`` degrees.
+
+    The boundary is the set of mesh edges between two faces with different labels (``F`` should
+    index welded vertices, so that neighbours share their vertices). NaN without a boundary.
+    """
+    V, F = _mesh(V, F)
+    labels = _labels(labels, len(F))
+    pairs, edges = _face_pairs(F)
+    cut = labels[pairs[:, 0]] != labels[pairs[:, 1]]
+    length = np.linalg.norm(V[edges[:, 0]] - V[edges[:, 1]], axis=1)
+    normal = np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])
+    normal /= np.maximum(np.linalg.norm(normal, axis=1, keepdims=True), np.finfo(float).tiny)
+    cosine = np.einsum("ij,ij->i", normal[pairs[:, 0]], normal[pairs[:, 1]])
+    sharp = cosine < np.cos(np.radians(angle))
+    total = length[cut].sum()
+    return float(length[cut & sharp].sum() / total) if total > 0 else float("nan")
+
+
+def boundary_jaggedness(V: npt.ArrayLike, F: npt.ArrayLike, labels: npt.ArrayLike,
+                        scale: float | None = None) -> float:
+    """Boundary length over the length of the same boundary smoothed at ``scale``.
+
+    The boundary curves (mesh edges between faces with different labels) are smoothed with
+    Taubin's λ|μ filter, junctions and ends held fixed, for ``(scale / mean edge length)²``
+    steps, a diffusion over about ``scale``; 1 means smooth, a staircase of grid steps gives
+    about √2. ``scale`` defaults to 2 % of the square root of the surface area.
+    """
+    V, F = _mesh(V, F)
+    labels = _labels(labels, len(F))
+    pairs, edges = _face_pairs(F)
+    edges = edges[labels[pairs[:, 0]] != labels[pairs[:, 1]]]
+    if len(edges) == 0:
+        return 1.0
+    vertices, ends = np.unique(edges, return_inverse=True)
+    ends = ends.reshape(-1, 2)
+    n = len(vertices)
+    adjacency = sp.coo_matrix((np.ones(2 * len(ends)), (ends.ravel(), ends[:, ::-1].ravel())), shape=(n, n)).tocsr()
+    degree = np.asarray(adjacency.sum(axis=1)).ravel()
+    average = sp.diags(1.0 / degree) @ adjacency
+    movable = (degree == 2)[:, None]
+    x = V[vertices]
+    length = float(np.linalg.norm(x[ends[:, 0]] - x[ends[:, 1]], axis=1).sum())
+    scale = 0.02 * np.sqrt(face_areas(V, F).sum()) if scale is None else scale
+    steps = int(min(_MAX_SMOOTHING_STEPS, np.ceil((scale / (length / len(ends))) ** 2)))
+    for _ in range(steps):
+        for factor in _TAUBIN:
+            x = np.where(movable, x + factor * (average @ x - x), x)
+    smoothed = float(np.linalg.norm(x[ends[:, 0]] - x[ends[:, 1]], axis=1).sum())
+    return length / smoothed if smoothed > 0 else 1.0
+
+
+#: Taubin's smoothing step (λ, μ): a low-pass filter that does not shrink closed curves.
+_TAUBIN = (0.5, -0.53)
+_MAX_SMOOTHING_STEPS = 5000
+
+
+def _face_pairs(F: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Pairs of faces sharing an edge (the first two faces of each edge) and that edge."""
+    edges, edge_of, face_of = _edges(F)
+    order = np.argsort(edge_of, kind="stable")
+    edge_sorted, faces_sorted = edge_of[order], face_of[order]
+    first = np.flatnonzero(np.r_[True, edge_sorted[1:] != edge_sorted[:-1]])
+    shared = first[(first + 1 < len(edge_sorted)) & (edge_sorted[np.minimum(first + 1, len(edge_sorted) - 1)]
+                                                     == edge_sorted[first])]
+    pairs = np.stack([faces_sorted[shared], faces_sorted[shared + 1]], axis=1)
+    return pairs, edges[edge_sorted[shared]]

@@ -20,7 +20,7 @@ from .affinity import AffinityProblem
 from .decimate import decimate
 from .factorize import best_factorization, resolve_k
 from .graph import DualGraph
-from .labels import absorb_fragments, argmax_labels, finalize_labels
+from .labels import absorb_fragments, argmax_labels, finalize_labels, snap_to_creases
 from .mesh import Mesh
 from .params import Params
 from .progress import Timer
@@ -89,17 +89,55 @@ def build_proxy(mesh: Mesh, graph: DualGraph, target_faces: int, min_region_frac
     for c in np.flatnonzero(kept):
         members = order[starts[c]:starts[c + 1]]
         V, F = decimate(mesh.vertices, mesh.welded_faces[members], max(MIN_COMPONENT_FACES, int(budget[c])))
-        tree = cKDTree(V[F].mean(axis=1))
-        nearest[members] = n_faces + tree.query(mesh.face_centroids[members], workers=-1)[1]
+        nearest[members] = n_faces + _nearest(cKDTree(V[F].mean(axis=1)), mesh.face_centroids[members])
         vertices.append(V)
         faces.append(F + n_vertices)
         n_vertices, n_faces = n_vertices + len(V), n_faces + len(F)
     V, F = np.concatenate(vertices), np.concatenate(faces)
     left_out = ~kept[component]
     if left_out.any():
-        nearest[left_out] = cKDTree(V[F].mean(axis=1)).query(mesh.face_centroids[left_out], workers=-1)[1]
+        nearest[left_out] = _nearest(cKDTree(V[F].mean(axis=1)), mesh.face_centroids[left_out])
     proxy = Mesh(V, F, np.arange(len(F)), len(F), f"{mesh.name} (proxy)")
     return Proxy(proxy, nearest, _mean_edge_length(proxy), True)
+
+
+def _nearest(tree: cKDTree, points: np.ndarray) -> np.ndarray:
+    """``tree.query(points)[1]``, the index of each point's nearest tree point, with fewer queries.
+
+    The points are taken in runs of ``_RUN`` (a file's faces mostly follow its surface). The mean
+    of a run is queried for its two nearest tree points, at distances ``d1 <= d2``: by the triangle
+    inequality, a point of the run closer than ``(d2 - d1) / 2`` to the mean has the first one as
+    its only nearest tree point, and takes it without a query. A margin (``_RUN_MARGIN`` of the
+    gap, and a gap far above float rounding) keeps the answer the tree's own; the other points
+    are queried.
+    """
+    n_runs = len(points) // _RUN
+    if n_runs == 0 or tree.n < 2:
+        return tree.query(points, workers=-1)[1]
+    in_runs = n_runs * _RUN
+    columns = [np.ascontiguousarray(points[:in_runs, k]).reshape(n_runs, _RUN) for k in range(3)]
+    mean = np.stack([column.mean(axis=1) for column in columns], axis=1)
+    distance, index = tree.query(mean, k=2, workers=-1)
+    gap = distance[:, 1] - distance[:, 0]
+    scale = max(float(np.abs(points).max()), float(np.abs(tree.data).max()))
+    reach = np.where(gap > 1e-9 * (distance[:, 1] + scale), _RUN_MARGIN * gap, 0.0)
+    offset, difference = np.zeros((n_runs, _RUN)), np.empty((n_runs, _RUN))
+    for k, column in enumerate(columns):
+        np.subtract(column, mean[:, k, None], out=difference)
+        difference *= difference
+        offset += difference
+    nearest = np.empty(len(points), dtype=np.int64)
+    nearest[:in_runs] = np.repeat(index[:, 0], _RUN)
+    unsure = np.ones(len(points), dtype=bool)
+    unsure[:in_runs] = (offset >= (reach**2)[:, None]).ravel()
+    nearest[unsure] = tree.query(points[unsure], workers=-1)[1]
+    return nearest
+
+
+#: _nearest: points per run ...
+_RUN = 16
+#: ... and the fraction of a run's gap ``d2 - d1`` within which its points skip the query.
+_RUN_MARGIN = 0.45
 
 
 def _mean_edge_length(mesh: Mesh) -> float:
@@ -151,6 +189,8 @@ def segment_with_proxy(mesh: Mesh, graph: DualGraph, proxy: Proxy, problems: Seq
             labels, memberships, band_faces = refine_boundaries(mesh, graph, labels, memberships, proxy.edge_length,
                                                                 patch_params, map_patches)
     with timer.stage("labels"):
+        if params.snap_creases:
+            labels = snap_to_creases(labels, mesh, graph, params.band_width * proxy.edge_length)
         labels = finalize_labels(labels, mesh, graph, split=params.split_regions,
                                  min_region_fraction=params.min_region_fraction)
     info = {"proxy_faces": proxy.mesh.n_faces, "proxy_edge_length": proxy.edge_length,

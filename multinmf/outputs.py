@@ -25,6 +25,7 @@ from .fileio import atomic_open, check_output_directory, make_directory, remove_
 from .formats import (OUTPUT_EXTENSIONS, label_width, labelled_faces, seg, segment_name, write_labelled_mesh,
                       write_mesh, written_by_multinmf)
 from .mesh import Mesh
+from .render import caption_text, render_png
 
 
 def part_name(stem: str, label: int, width: int = 2, suffix: str = ".ply") -> str:
@@ -144,6 +145,10 @@ class OutputSet:
         The (k, faces) float32 soft memberships (``.npy``).
     split_dir : Path, optional
         A directory for one mesh per region.
+    png : Path, optional
+        A picture: several views, one colour per region (:func:`multinmf.render.render_png`).
+    up : str, optional
+        The picture's up axis (``"x"``, ``"y"`` or ``"z"``; guessed when None).
     """
 
     ply: Path
@@ -151,6 +156,8 @@ class OutputSet:
     json: Path | str | None = None
     memberships: Path | None = None
     split_dir: Path | None = None
+    png: Path | None = None
+    up: str | None = None
 
     def for_k(self, k: int) -> "OutputSet":
         """The set for one k of several: ``OUT_k4.ply``, ``OUT_k4.seg``, ..., ``SPLIT_DIR/k4``."""
@@ -161,15 +168,17 @@ class OutputSet:
             return path.with_name(f"{path.stem}_k{k}{path.suffix}")
 
         return OutputSet(with_k(self.ply), with_k(self.seg), with_k(self.json), with_k(self.memberships),
-                         None if self.split_dir is None else Path(self.split_dir) / f"k{k}")
+                         None if self.split_dir is None else Path(self.split_dir) / f"k{k}", with_k(self.png),
+                         self.up)
 
     def files(self) -> list[Path]:
         """Every output file (not standard output, not the split directory)."""
-        return [Path(p) for p in (self.ply, self.seg, self.json, self.memberships) if p not in (None, "-")]
+        return [Path(p) for p in (self.ply, self.seg, self.json, self.memberships, self.png) if p not in (None, "-")]
 
     def describe(self) -> dict[str, str]:
         """The outputs by kind, for JSON summaries."""
-        return {kind: str(path) for kind, path in dataclasses.asdict(self).items() if path is not None}
+        return {kind: str(path) for kind, path in dataclasses.asdict(self).items()
+                if path is not None and kind != "up"}
 
 
 def write_outputs(outputs: OutputSet, mesh: Mesh, result: Any, extra: dict[str, Any],
@@ -198,6 +207,9 @@ def write_outputs(outputs: OutputSet, mesh: Mesh, result: Any, extra: dict[str, 
         seg.write_seg(outputs.seg, result.labels)
     if outputs.memberships is not None:
         write_memberships(outputs.memberships, result.memberships)
+    if outputs.png is not None:
+        render_png(outputs.png, mesh, result.labels, up=outputs.up,
+                   caption=caption_text(mesh, result.labels, result.n_segments))
     if outputs.split_dir is not None:
         write_segment_meshes(outputs.split_dir, mesh, result.labels, Path(outputs.ply).stem, Path(outputs.ply).suffix)
     summary = {**result.summary(), **extra, "outputs": outputs.describe()}

@@ -130,6 +130,8 @@ class Params:
     random_state: int = _integer(0, "seed of every random choice; equal seeds give equal labels", 0, MAX_SEED,
                                  flag="--seed")
     split_regions: bool = _switch(True, "split labels into connected regions")
+    snap_creases: bool = _switch(True, "multires, on meshes made of patches between sharp creases (CAD "
+                                 "parts): move boundaries that run beside a crease onto it")
     min_region_fraction: float = _number(
         MIN_REGION_FRACTION, "merge regions smaller than this fraction of the surface area into a neighbour; "
         "components below it are left out of the proxy", check_unit_interval, PREPARE)

@@ -240,6 +240,13 @@ def resolve_up(up: int | str | None, vertices: np.ndarray) -> int:
     raise ParameterError(f"up must be x, y, z or 0, 1, 2, got {up!r}")
 
 
+def check_png_path(path: str | os.PathLike) -> None:
+    """Refuse a picture path that does not end in ``.png`` (before any work)."""
+    if os.fspath(path).lower().endswith(".png"):
+        return
+    raise ParameterError(f"{path}: the picture must be a .png file")
+
+
 def caption_text(mesh: Mesh, labels: np.ndarray | None = None, k: int | None = None) -> str:
     """The default caption, e.g. ``"bunny.obj · k = 6 · 6 regions · 69,451 faces"``: the file name
     of ``mesh``, ``k`` (segments asked for) if given, the number of distinct ``labels`` (one per

@@ -130,8 +130,9 @@ def fewer_regions_reason(n_regions: int, k: int, memberships: np.ndarray, min_re
     if winning < k:
         return (f"{k - winning} of the {k} factors is the largest membership of no face: the shape "
                 f"offers fewer parts than k at this scale")
-    return (f"every factor won faces, but {k - n_regions} parts were too small (under {min_region_fraction:.1%} "
-            f"of the area, --min-region-fraction) or too thin to keep and were merged into their neighbours")
+    return (f"every factor won faces, but {k - n_regions} parts were merged into their neighbours: too small "
+            f"(under {min_region_fraction:.1%} of the area, --min-region-fraction), too thin to keep, or "
+            f"inside crease patches mostly covered by other parts (--no-snap-creases)")
 
 
 def more_regions_reason(n_regions: int, k: int, component_ranks: tuple[int, ...]) -> str:

@@ -55,6 +55,28 @@ def test_k_list_writes_one_output_set_per_k(starfish, tmp_path):
         assert (tmp_path / f"o_k{k}.ply").exists() and len(read_seg(tmp_path / f"o_k{k}.seg")) == 2000
 
 
+def test_pictures_and_page_for_every_k(starfish, tmp_path, capsys):
+    from PIL import Image
+
+    mesh, _ = starfish
+    assert main(["segment", str(mesh), "-k", "3,5", "-o", str(tmp_path / "o.obj"), "--png", str(tmp_path / "o.png"),
+                 "--html", str(tmp_path / "o.html"), "--up", "z"]) == 0
+    for k in (3, 5):
+        assert Image.open(tmp_path / f"o_k{k}.png").size[0] >= 800
+        assert (tmp_path / f"o_k{k}.obj").read_text().startswith("# written by multinmf")
+    page = (tmp_path / "o.html").read_text()
+    assert "k = 3" in page and "k = 5" in page
+    assert "explore -> " in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("option, name", [("--png", "o.jpg"), ("--html", "o.txt"), ("-o", "o.stl")])
+def test_unknown_output_kinds_are_refused_before_any_work(starfish, tmp_path, capsys, option, name):
+    mesh, _ = starfish
+    args = {"-o": str(tmp_path / "o.ply"), option: str(tmp_path / name)}
+    assert main(["segment", str(mesh), "-k", "3", *[x for pair in args.items() for x in pair]]) == 2
+    assert name in capsys.readouterr().err and list(tmp_path.iterdir()) == []
+
+
 def test_json_to_stdout(starfish, tmp_path, capsys):
     mesh, _ = starfish
     assert main(["segment", str(mesh), "-k", "2", "-o", str(tmp_path / "o.ply"), "--json", "-", "--quiet"]) == 0
@@ -177,3 +199,40 @@ def test_k_lists_and_auto_are_accepted_by_segment_and_batch():
         for text, ks in (("4,6,8", [4, 6, 8]), ("auto", ["auto"])):
             assert parser.parse_args([command, *argv[:k_at], text, *argv[k_at:]]).k == ks
     assert parser.parse_args(["evaluate", "--psb", "p", "-k", "auto"]).k == "auto"
+
+
+def _stderr_of(args: list[str], terminal: bool) -> str:
+    """What ``multinmf ARGS`` writes to stderr, with stderr a terminal (a pseudo-terminal) or a pipe."""
+    import fcntl
+    import os
+    import pty
+    import struct
+    import termios
+
+    command = [sys.executable, "-m", "multinmf", *args]
+    if not terminal:
+        return subprocess.run(command, stderr=subprocess.PIPE, text=True, check=True).stderr
+    leader, follower = pty.openpty()
+    fcntl.ioctl(follower, termios.TIOCSWINSZ, struct.pack("HHHH", 24, 100, 0, 0))  # 24 x 100 characters
+    process = subprocess.Popen(command, stderr=follower, stdout=subprocess.DEVNULL)
+    os.close(follower)
+    chunks = []
+    while True:
+        try:
+            chunk = os.read(leader, 4096)
+        except OSError:  # the child closed the terminal
+            break
+        if not chunk:
+            break
+        chunks.append(chunk)
+    os.close(leader)
+    assert process.wait() == 0
+    return b"".join(chunks).decode(errors="replace")
+
+
+def test_progress_bars_only_on_a_terminal(starfish, tmp_path):
+    mesh, _ = starfish
+    args = ["segment", str(mesh), "-k", "4", "-o", str(tmp_path / "o.ply")]
+    assert "NMF k=4" in _stderr_of(args, terminal=True)
+    piped = _stderr_of(args, terminal=False)
+    assert "k=4: 4 regions" in piped and "NMF k=" not in piped and "\r" not in piped

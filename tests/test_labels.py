@@ -4,7 +4,7 @@ import numpy as np
 
 from multinmf.graph import dual_graph
 from multinmf.labels import (finalize_labels, merge_small_regions, number_by_area, pieces_per_label,
-                             shared_edge_lengths, split_disconnected)
+                             shared_edge_lengths, snap_to_creases, split_disconnected)
 from multinmf.mesh import from_arrays
 
 from conftest import grid
@@ -68,3 +68,36 @@ def test_pieces_per_label_counts_connected_pieces():
     labels = np.where(cell < 2, 0, np.where(cell < 4, 1, np.where(cell < 6, 0, 3)))
     assert pieces_per_label(labels, graph).tolist() == [2, 1, 0, 1]  # label 2 is absent
     assert pieces_per_label(finalize_labels(labels, mesh, graph, min_region_fraction=0.0), graph).tolist() == [1] * 4
+
+
+def _fine_box():
+    import trimesh
+
+    box = trimesh.creation.box().subdivide().subdivide().subdivide()  # 768 faces, 6 flat sides
+    return from_arrays(box.vertices, box.faces)
+
+
+def test_slivers_beside_creases_snap_onto_them_and_real_cuts_stay():
+    mesh = _fine_box()
+    graph = dual_graph(mesh)
+    side = np.argmax(np.abs(mesh.face_normals), axis=1) * 2 + (mesh.face_normals.sum(axis=1) > 0)
+    y, z = mesh.face_centroids[:, 1], mesh.face_centroids[:, 2]
+    jagged = np.where((side == 0) & (y > 0.3), 2, side)  # a strip of side 0 along its crease with side 2
+    np.testing.assert_array_equal(snap_to_creases(jagged, mesh, graph, reach=0.3), side)
+    halved = np.where((side == 0) & (z > 0), 6, side)  # a cut across the middle of side 0
+    np.testing.assert_array_equal(snap_to_creases(halved, mesh, graph, reach=0.3), halved)
+
+
+def test_smooth_surfaces_and_label_losses_are_left_alone():
+    import trimesh
+
+    sphere = trimesh.creation.icosphere(3)
+    mesh = from_arrays(sphere.vertices, sphere.faces)
+    labels = (mesh.face_centroids[:, 0] > 0.1).astype(int)
+    np.testing.assert_array_equal(snap_to_creases(labels, mesh, dual_graph(mesh), reach=1.0), labels)
+    box = _fine_box()
+    side = np.argmax(np.abs(box.face_normals), axis=1) * 2 + (box.face_normals.sum(axis=1) > 0)
+    y, z = box.face_centroids[:, 1], box.face_centroids[:, 2]
+    strips = np.select([(side == 0) & (y > 0.3), (side == 0) & (y < -0.3), (side == 0) & (z > 0.3)],
+                       [10, 11, 12], side)  # three labels living only in slivers: snapping would lose them
+    np.testing.assert_array_equal(snap_to_creases(strips, box, dual_graph(box), reach=0.3), strips)

@@ -319,3 +319,39 @@ def test_bad_mesh_and_areas_raise():
         hamming(a, a, np.ones(3))
     with pytest.raises(ValueError, match="labels_b must have one label per face"):
         rand_index_error(a, a[:-1])
+
+
+def _grid(n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A flat n x n grid of unit squares, two triangles each, and the (i, j) cell of each triangle."""
+    i, j = np.meshgrid(np.arange(n + 1), np.arange(n + 1), indexing="ij")
+    V = np.c_[i.ravel(), j.ravel(), np.zeros(i.size)].astype(float)
+    ci, cj = np.meshgrid(np.arange(n), np.arange(n), indexing="ij")
+    a = (ci * (n + 1) + cj).ravel()
+    b, c, d = a + (n + 1), a + (n + 2), a + 1
+    F = np.concatenate([np.c_[a, b, c], np.c_[a, c, d]])
+    cells = np.tile(np.c_[ci.ravel(), cj.ravel()], (2, 1))
+    return V, F, cells
+
+
+def test_a_straight_boundary_is_smooth_and_a_staircase_is_not():
+    from multinmf.metrics import boundary_jaggedness
+
+    V, F, cells = _grid(40)
+    straight = boundary_jaggedness(V, F, cells[:, 0] < 20)
+    staircase = boundary_jaggedness(V, F, cells.sum(axis=1) < 40, scale=4.0)
+    assert straight == pytest.approx(1.0, abs=1e-6)
+    assert 1.3 < staircase < 1.45  # a staircase of unit steps is √2 as long as its diagonal
+    assert boundary_jaggedness(V, F, np.zeros(len(F), int)) == 1.0
+
+
+def test_crease_fraction_counts_boundary_length_on_sharp_edges():
+    import trimesh
+
+    from multinmf.metrics import crease_fraction
+
+    box = trimesh.creation.box()
+    side = np.argmax(np.abs(box.face_normals), axis=1) * 2 + (box.face_normals.sum(axis=1) > 0)
+    assert crease_fraction(box.vertices, box.faces, side) == pytest.approx(1.0)
+    V, F, cells = _grid(10)
+    assert crease_fraction(V, F, cells[:, 0] < 5) == 0.0
+    assert np.isnan(crease_fraction(V, F, np.zeros(len(F), int)))

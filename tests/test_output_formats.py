@@ -174,7 +174,7 @@ def test_vtp_layout_holds_triangles_labels_and_colours(tmp_path, quads):
 
 @pytest.mark.parametrize("suffix", [".vtp", ".vtk"])
 def test_vtk_files_read_by_pyvista(tmp_path, quads, suffix):
-    pyvista = pytest.importorskip("pyvista", reason="pyvista is not installed (optional 'render' extra)")
+    pyvista = pytest.importorskip("pyvista", reason="pyvista is in the 'test' extra: pip install -e '.[test]'")
     mesh, labels, triangle_labels, colors = quads
     write_labelled_mesh(tmp_path / f"out{suffix}", mesh, labels)
     loaded = pyvista.read(tmp_path / f"out{suffix}")

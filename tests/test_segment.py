@@ -203,3 +203,27 @@ def test_fewer_regions_than_k_say_why(tmp_path, capsys):
     assert main(["segment", str(mesh), "-k", "12", "-o", str(tmp_path / "o.ply"), "--json", str(tmp_path / "o.json")]) == 0
     assert "warning: k=12 gave fewer regions" in capsys.readouterr().err
     assert json.loads((tmp_path / "o.json").read_text())["fewer_regions"]
+
+
+def test_rank_is_shared_by_area_with_largest_remainders():
+    from multinmf.factorize import allot_rank
+
+    ranks = allot_rank(np.array([0.89, 0.054, 0.022, 0.006]), np.array([9000, 500, 200, 60]), 6)
+    assert ranks.tolist() == [6, 0, 0, 0]
+    assert allot_rank(np.array([3.0, 1.0]), np.array([100, 100]), 4).tolist() == [3, 1]
+    assert allot_rank(np.array([0.5, 0.3, 0.2]), np.array([100, 100, 100]), 5).tolist() == [3, 1, 1]
+    assert allot_rank(np.array([0.9, 0.1]), np.array([2, 100]), 6).tolist() == [2, 4]  # no more factors than faces
+
+
+def test_small_components_do_not_take_factors_from_the_body():
+    body = datasets.make("starfish", 3000)
+    pebble = trimesh.creation.icosphere(2, radius=0.15)
+    pebble.vertices += body.vertices.max(axis=0) + 1.0
+    V = np.vstack([body.vertices, pebble.vertices])
+    F = np.vstack([body.faces, pebble.faces + len(body.vertices)])
+    result = segment(V, F, 6, progress=False)
+    on_body = result.labels[:len(body.faces)]
+    assert len(np.unique(on_body)) == 6  # the star's six parts, as without the pebble
+    assert len(np.unique(result.labels[len(body.faces):])) == 1
+    assert result.n_regions == 7 and "components" in result.summary()["more_regions"]
+    assert result.summary()["component_ranks"] in ([6, 0], [0, 6])

@@ -1,4 +1,4 @@
-"""Command line: ``multinmf segment``, ``generate``, ``compare``, ``evaluate`` and ``batch``.
+"""Command line: ``multinmf segment``, ``render``, ``view``, ``generate``, ``compare``, ``evaluate`` and ``batch``.
 
 One module per subcommand (``cmd_*.py``, each with ``add_parser`` and ``run``); the pipeline
 options they share are derived from :class:`multinmf.params.Params` in :mod:`.options`.
@@ -25,7 +25,7 @@ from ..errors import MultinmfError
 from . import cmd_batch, cmd_compare, cmd_evaluate, cmd_generate, cmd_render, cmd_segment, cmd_view
 
 EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_INTERRUPTED, EXIT_TERMINATED = 0, 1, 2, 130, 143
-COMMANDS = (cmd_segment, cmd_generate, cmd_compare, cmd_evaluate, cmd_batch, cmd_render, cmd_view)
+COMMANDS = (cmd_segment, cmd_render, cmd_view, cmd_generate, cmd_compare, cmd_evaluate, cmd_batch)
 
 
 class Terminated(KeyboardInterrupt):

@@ -9,7 +9,7 @@ from pathlib import Path
 from typing import Any
 
 from ..errors import MultinmfError, ParameterError
-from .options import positive_int
+from .options import add_up_option, positive_int
 
 
 def add_parser(commands: Any) -> argparse.ArgumentParser:
@@ -20,10 +20,7 @@ def add_parser(commands: Any) -> argparse.ArgumentParser:
     ren.add_argument("seg", type=Path, nargs="?", help="labels, one per face of the mesh (.seg); "
                                                       "one colour per region")
     ren.add_argument("-o", "--output", type=Path, required=True, help="PNG to write")
-    up = ren.add_mutually_exclusive_group()
-    up.add_argument("--up", choices=("x", "y", "z"), help="axis drawn upwards (default: guessed from the shape)")
-    for axis in "xyz":
-        up.add_argument(f"-{axis}", dest="up", action="store_const", const=axis, help=f"same as --up {axis}")
+    add_up_option(ren)
     ren.add_argument("--caption", help="caption text (default: file name, region count and face count; "
                                        "'' for none)")
     ren.add_argument("--width", type=positive_int, default=1600,
@@ -41,11 +38,10 @@ def run(args: argparse.Namespace) -> int:
     from ..formats.seg import read_seg
     from ..mesh import face_limit
     from ..params import DEFAULTS
-    from ..render import MAX_WIDTH, MIN_WIDTH, render_png, triangle_labels
+    from ..render import MAX_WIDTH, MIN_WIDTH, check_png_path, render_png, triangle_labels
 
     log = (lambda msg: None) if args.quiet else (lambda msg: print(msg, file=sys.stderr))
-    if args.output.suffix.lower() != ".png":
-        raise ParameterError(f"{args.output}: the output must be a .png file")
+    check_png_path(args.output)
     if not MIN_WIDTH <= args.width <= MAX_WIDTH:
         raise ParameterError(f"--width must be from {MIN_WIDTH} to {MAX_WIDTH} pixels, got {args.width}")
     check_output_paths([args.output], args.mesh)

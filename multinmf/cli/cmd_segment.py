@@ -11,7 +11,7 @@ from typing import Any
 
 from ..errors import MultinmfError, ParameterError
 from ..outputs import OutputSet
-from .options import (add_pipeline_options, add_scheduler_arguments, cluster_security, k_values, pipeline_params,
+from .options import (add_pipeline_options, add_scheduler_arguments, add_up_option, cluster_security, k_values, pipeline_params,
                       positive_int)
 
 
@@ -29,6 +29,11 @@ def add_parser(commands: Any) -> argparse.ArgumentParser:
     seg.add_argument("--json", help="write a JSON summary ('-' for stdout)")
     seg.add_argument("--memberships", type=Path, help="write soft memberships (k x faces float32 .npy)")
     seg.add_argument("--split-dir", type=Path, help="write one mesh per segment into this directory")
+    seg.add_argument("--png", type=Path, help="draw the segmentation from four sides into this PNG "
+                                              "(one per k, named like -o)")
+    seg.add_argument("--html", type=Path, help="write a self-contained page to explore the segmentation "
+                                               "in a browser (one page for every k)")
+    add_up_option(seg)
     seg.add_argument("--threads", type=positive_int, help="cap BLAS threads")
     seg.add_argument("--max-faces", type=positive_int,
                      help="refuse meshes with more faces, checked from the file header before the mesh "
@@ -41,7 +46,7 @@ def add_parser(commands: Any) -> argparse.ArgumentParser:
 
 
 def _output_sets(args: argparse.Namespace) -> list[OutputSet]:
-    outputs = OutputSet(args.output, args.seg, args.json, args.memberships, args.split_dir)
+    outputs = OutputSet(args.output, args.seg, args.json, args.memberships, args.split_dir, args.png, args.up)
     return [outputs] if len(args.k) == 1 else [outputs.for_k(k) for k in args.k]
 
 
@@ -50,7 +55,15 @@ def _check_outputs(args: argparse.Namespace, output_sets: list[OutputSet]) -> No
     from ..formats import check_output_format
     from ..outputs import check_split_dir
 
+    from ..render import check_png_path
+    from ..viewer import check_html_path
+
+    if args.png is not None:
+        check_png_path(args.png)
+    if args.html is not None:
+        check_html_path(args.html)
     files = [path for outputs in output_sets for path in outputs.files()]
+    files += [args.html] if args.html is not None else []
     check_output_paths(files, args.input)
     check_output_format(args.output)
     for outputs in output_sets:
@@ -68,6 +81,7 @@ def run(args: argparse.Namespace) -> int:
     from ..formats import declared_face_count, load_mesh
     from ..mesh import face_limit
     from ..outputs import write_outputs
+    from ..viewer import write_viewer
 
     output_sets = _output_sets(args)
     _check_outputs(args, output_sets)
@@ -109,6 +123,9 @@ def run(args: argparse.Namespace) -> int:
             log(f"k={result.n_segments}: {result.n_regions} regions -> {outputs.ply}")
             if "fewer_regions" in result.info:
                 log(f"warning: k={result.n_segments} gave fewer regions: {result.info['fewer_regions']}")
+        if args.html is not None:
+            write_viewer(args.html, mesh, [(f"k = {result.n_segments}", result.labels) for result in results])
+            log(f"explore -> {args.html}")
     log(f"done in {time.perf_counter() - start:.2f} s")
     return 0
 

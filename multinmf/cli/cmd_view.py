@@ -9,11 +9,7 @@ from typing import Any
 
 import numpy as np
 
-from ..errors import MultinmfError, ParameterError
-
-#: Names the page may have (any other output name is refused: it would not open as a page).
-HTML_SUFFIXES = (".html", ".htm")
-
+from ..errors import MultinmfError
 
 def add_parser(commands: Any) -> argparse.ArgumentParser:
     view = commands.add_parser("view", help="write an HTML page showing a mesh's segmentations (works offline)")
@@ -30,10 +26,9 @@ def add_parser(commands: Any) -> argparse.ArgumentParser:
 def run(args: argparse.Namespace) -> int:
     from ..fileio import check_output_paths
     from ..formats import load_mesh
-    from ..viewer import write_viewer
+    from ..viewer import check_html_path, write_viewer
 
-    if args.output.suffix.lower() not in HTML_SUFFIXES:
-        raise ParameterError(f"{args.output}: the page must be an .html file")
+    check_html_path(args.output)
     check_output_paths([args.output], args.mesh)
     mesh = load_mesh(args.mesh)
     labelings = [_seg_labeling(path, mesh) for path in args.segs] or [_ply_labeling(args.mesh)]

@@ -110,6 +110,14 @@ def positive_seconds(text: str) -> float:
         raise argparse.ArgumentTypeError(f"expected a positive number of seconds, got {text!r}") from None
 
 
+def add_up_option(parser: argparse.ArgumentParser) -> None:
+    """``--up x|y|z`` (and ``-x``, ``-y``, ``-z``): the axis a picture draws upwards."""
+    up = parser.add_mutually_exclusive_group()
+    up.add_argument("--up", choices=("x", "y", "z"), help="axis drawn upwards in pictures (default: guessed)")
+    for axis in "xyz":
+        up.add_argument(f"-{axis}", dest="up", action="store_const", const=axis, help=f"same as --up {axis}")
+
+
 def add_scheduler_arguments(parser: argparse.ArgumentParser, help_text: str) -> None:
     """``--scheduler``, ``--connect-timeout`` and the TLS options (``batch`` and ``segment``)."""
     parser.add_argument("--scheduler", metavar="ADDRESS", help=help_text)
