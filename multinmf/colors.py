@@ -15,11 +15,19 @@ _PALETTE = np.array([
 
 def label_colors(n: int) -> np.ndarray:
     """(n, 3) uint8 RGB colours, one per label, distinct for the first 20."""
-    if n <= len(_PALETTE):
-        return _PALETTE[:n].copy()
-    hue = (np.arange(n - len(_PALETTE)) * 0.618033988749895) % 1.0
-    extra = _hsv_to_rgb(hue, 0.65, 0.9)
-    return np.concatenate([_PALETTE, extra])
+    return colors_of(np.arange(n))
+
+
+def colors_of(labels: np.ndarray) -> np.ndarray:
+    """(len(labels), 3) uint8 colour of each label value (>= 0): the palette for the first 20, then a
+    golden-ratio walk in hue. A colour depends on the value alone, so huge label ids cost nothing."""
+    labels = np.asarray(labels, dtype=np.int64)
+    palette = labels < len(_PALETTE)
+    rgb = np.empty((len(labels), 3), dtype=np.uint8)
+    rgb[palette] = _PALETTE[labels[palette]]
+    rest = labels[~palette] - len(_PALETTE)
+    rgb[~palette] = _hsv_to_rgb((rest * 0.618033988749895) % 1.0, 0.65, 0.9)
+    return rgb
 
 
 def _hsv_to_rgb(h: np.ndarray, s: float, v: float) -> np.ndarray:

@@ -15,7 +15,7 @@ from typing import Iterator
 
 import numpy as np
 
-from .colors import label_colors
+from .colors import colors_of
 from .errors import MultinmfError, ParameterError
 from .fileio import atomic_open
 from .mesh import Mesh
@@ -330,7 +330,7 @@ def _triangle_colors(per_triangle: np.ndarray | None, n_triangles: int) -> tuple
     """(t, 3) float64 RGB (0-255) and (t,) int64 label per triangle (all 0 without labels)."""
     if per_triangle is None:
         return np.tile(np.array(NEUTRAL, dtype=np.float64), (n_triangles, 1)), np.zeros(n_triangles, np.int64)
-    return label_colors(int(per_triangle.max(initial=0)) + 1).astype(np.float64)[per_triangle], per_triangle
+    return colors_of(per_triangle).astype(np.float64), per_triangle
 
 
 def _view_rotation(up: int, azimuth: float, elevation: float, vertices: np.ndarray) -> np.ndarray:

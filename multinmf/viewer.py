@@ -26,7 +26,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from .colors import label_colors
+from .colors import colors_of
 from .errors import ParameterError
 from .fileio import atomic_open
 from .mesh import Mesh
@@ -162,7 +162,7 @@ def _regions(mesh: Mesh, labels: np.ndarray) -> tuple[dict[str, list], np.ndarra
     region index (the rank of its label among the labeling's distinct labels)."""
     ids, region_of_face, faces = np.unique(labels, return_inverse=True, return_counts=True)
     areas = np.bincount(region_of_face[mesh.face_origin], weights=mesh.face_areas, minlength=len(ids))
-    colors = [f"#{r:02x}{g:02x}{b:02x}" for r, g, b in label_colors(int(ids[-1]) + 1)[ids].tolist()]
+    colors = [f"#{r:02x}{g:02x}{b:02x}" for r, g, b in colors_of(ids).tolist()]
     table = {"ids": ids.tolist(), "colors": colors, "faces": faces.tolist(), "areas": areas.tolist()}
     return table, region_of_face.reshape(-1)
 

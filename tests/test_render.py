@@ -208,3 +208,21 @@ def test_psb_model_renders_upright_with_its_regions(tmp_path):
     image = render.render_image(mesh, labels, width=800)
     for color in label_colors(len(np.unique(labels))):
         assert _shading_matches(image, color).any()
+
+
+def test_huge_label_ids_cost_no_memory(starfish, starfish_files, tmp_path):
+    import tracemalloc
+
+    mesh, labels = starfish
+    huge = np.where(labels == 0, 10**12, labels)  # a .seg may hold any integer
+    tracemalloc.start()
+    try:
+        image = render.render_image(mesh, huge, width=800)
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert peak < 200 << 20 and image.shape[1] == 800
+    write_seg(tmp_path / "huge.seg", huge)
+    path, _ = starfish_files
+    assert main(["view", str(path), str(tmp_path / "huge.seg"), "-o", str(tmp_path / "v.html"), "--quiet"]) == 0
+    assert main(["render", str(path), str(tmp_path / "huge.seg"), "-o", str(tmp_path / "v.png"), "--quiet"]) == 0

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..colors import label_colors
+from ..colors import colors_of
 from ..errors import ParameterError
 from ..mesh import Mesh
 
@@ -48,7 +48,7 @@ def labelled_faces(mesh: Mesh, labels: np.ndarray, path: str | os.PathLike) -> t
     if len(labels) != mesh.n_source_faces:
         raise ParameterError(f"{path}: {len(labels)} labels for a mesh of {mesh.n_source_faces} faces")
     triangle_labels = labels[mesh.face_origin]
-    colors = label_colors(int(triangle_labels.max(initial=0)) + 1)[triangle_labels]
+    colors = colors_of(triangle_labels)
     return triangle_labels, colors
 
 
