@@ -23,7 +23,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, Any, Iterator
 
-from .errors import MultinmfError
+from .errors import MultinmfError, ParameterError
 
 #: Temporary files of :func:`atomic_open`: ``.<name>.multinmf-<pid>-<token>.tmp``.
 _TEMPORARY = re.compile(r"\.(?s:.*)\.multinmf-(\d{1,10})-[0-9a-f]{8}\.tmp")
@@ -272,6 +272,13 @@ def _alive(pid: int) -> bool:
 
 def _directory_of(path: Path) -> Path:
     return path.parent if str(path.parent) else Path(".")
+
+
+def check_suffix(path: str | os.PathLike, suffixes: tuple[str, ...], kind: str) -> None:
+    """Refuse, before any work, an output ``path`` not ending in one of ``suffixes`` (any case);
+    ``kind`` names the file in the message, e.g. ``"a picture (.png)"``."""
+    if not os.fspath(path).lower().endswith(suffixes):
+        raise ParameterError(f"{path}: the output must be {kind}")
 
 
 def check_output_paths(paths: list[str | os.PathLike], source: str | os.PathLike | None = None) -> None:

@@ -73,6 +73,8 @@ _UP_SAMPLES = 200_000
 _INSIDE_TOLERANCE = 1e-5
 #: Axis names accepted for ``up``.
 AXES = "xyz"
+#: What a picture's file name ends with.
+PNG_SUFFIXES = (".png",)
 
 
 def display_copy(mesh: Mesh, labels: np.ndarray | None,
@@ -238,13 +240,6 @@ def resolve_up(up: int | str | None, vertices: np.ndarray) -> int:
     if isinstance(up, (int, np.integer)) and not isinstance(up, bool) and 0 <= up <= 2:
         return int(up)
     raise ParameterError(f"up must be x, y, z or 0, 1, 2, got {up!r}")
-
-
-def check_png_path(path: str | os.PathLike) -> None:
-    """Refuse a picture path that does not end in ``.png`` (before any work)."""
-    if os.fspath(path).lower().endswith(".png"):
-        return
-    raise ParameterError(f"{path}: the picture must be a .png file")
 
 
 def caption_text(mesh: Mesh, labels: np.ndarray | None = None, k: int | None = None) -> str:

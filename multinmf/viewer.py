@@ -52,13 +52,6 @@ _SLOT = re.compile(r"@(TITLE|IMPORTMAP|DATA|APP)@")
 HTML_SUFFIXES = (".html", ".htm")
 
 
-def check_html_path(path: str | os.PathLike) -> None:
-    """Refuse a page path that does not end in ``.html`` or ``.htm`` (before any work)."""
-    if os.fspath(path).lower().endswith(HTML_SUFFIXES):
-        return
-    raise ParameterError(f"{path}: the page must be an .html file")
-
-
 def write_viewer(path: str | os.PathLike, mesh: Mesh, labelings: Sequence[tuple[str, np.ndarray]], *,
                  title: str | None = None, max_faces: int = DISPLAY_FACES) -> None:
     """Write a self-contained HTML page showing ``mesh`` coloured by each of ``labelings``.

@@ -113,7 +113,7 @@ def test_batch_done_failed_manifest(first_run):
     # the embedded cluster listened on loopback; progress and the dashboard note went to stderr
     assert data["cluster"]["local"] and data["cluster"]["scheduler"].startswith("tcp://127.0.0.1:")
     assert data["cluster"]["dashboard"].startswith("http://127.0.0.1:")
-    assert "dashboard" in err and "meshes" in err and "6/6" in err
+    assert "dashboard" in err and "5 done, 1 failed" in err and "\r" not in err  # no progress bar on a pipe
 
 
 def test_hostile_names_stay_inside_out(first_run, corpus):

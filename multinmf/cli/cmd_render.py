@@ -33,15 +33,15 @@ def add_parser(commands: Any) -> argparse.ArgumentParser:
 
 
 def run(args: argparse.Namespace) -> int:
-    from ..fileio import check_output_paths
+    from ..fileio import check_output_paths, check_suffix
     from ..formats import load_mesh
     from ..formats.seg import read_seg
     from ..mesh import face_limit
     from ..params import DEFAULTS
-    from ..render import MAX_WIDTH, MIN_WIDTH, check_png_path, render_png, triangle_labels
+    from ..render import MAX_WIDTH, MIN_WIDTH, PNG_SUFFIXES, render_png, triangle_labels
 
     log = (lambda msg: None) if args.quiet else (lambda msg: print(msg, file=sys.stderr))
-    check_png_path(args.output)
+    check_suffix(args.output, PNG_SUFFIXES, "a picture (.png)")
     if not MIN_WIDTH <= args.width <= MAX_WIDTH:
         raise ParameterError(f"--width must be from {MIN_WIDTH} to {MAX_WIDTH} pixels, got {args.width}")
     check_output_paths([args.output], args.mesh)

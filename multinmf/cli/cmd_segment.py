@@ -55,13 +55,14 @@ def _check_outputs(args: argparse.Namespace, output_sets: list[OutputSet]) -> No
     from ..formats import check_output_format
     from ..outputs import check_split_dir
 
-    from ..render import check_png_path
-    from ..viewer import check_html_path
+    from ..fileio import check_suffix
+    from ..render import PNG_SUFFIXES
+    from ..viewer import HTML_SUFFIXES
 
     if args.png is not None:
-        check_png_path(args.png)
+        check_suffix(args.png, PNG_SUFFIXES, "a picture (.png)")
     if args.html is not None:
-        check_html_path(args.html)
+        check_suffix(args.html, HTML_SUFFIXES, "a page (.html)")
     files = [path for outputs in output_sets for path in outputs.files()]
     files += [args.html] if args.html is not None else []
     check_output_paths(files, args.input)

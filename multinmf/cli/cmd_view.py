@@ -24,11 +24,11 @@ def add_parser(commands: Any) -> argparse.ArgumentParser:
 
 
 def run(args: argparse.Namespace) -> int:
-    from ..fileio import check_output_paths
+    from ..fileio import check_output_paths, check_suffix
     from ..formats import load_mesh
-    from ..viewer import check_html_path, write_viewer
+    from ..viewer import HTML_SUFFIXES, write_viewer
 
-    check_html_path(args.output)
+    check_suffix(args.output, HTML_SUFFIXES, "a page (.html)")
     check_output_paths([args.output], args.mesh)
     mesh = load_mesh(args.mesh)
     labelings = [_seg_labeling(path, mesh) for path in args.segs] or [_ply_labeling(args.mesh)]
