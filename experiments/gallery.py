@@ -55,8 +55,11 @@ def row(name: str, k: int, result, seconds: float, png: Path) -> list:
 
 
 def mesh_pictures(out: Path, strips: set[str]) -> list[list]:
+    folder = data_root() / "meshes"
+    if not folder.is_dir():
+        sys.exit(f"skipped: meshes not found at {folder} (set MULTINMF_DATA to the directory that contains meshes/)")
     rows = []
-    for path in sorted((data_root() / "meshes").iterdir()):
+    for path in sorted(folder.iterdir()):
         mesh = load_mesh(path)
         start = time.process_time()
         solver = SegmentationSolver(mesh)

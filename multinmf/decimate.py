@@ -9,6 +9,8 @@ from __future__ import annotations
 import fast_simplification
 import numpy as np
 
+from .mesh import BLOCK_FACES, blocks, row_hashes
+
 
 def decimate(vertices: np.ndarray, faces: np.ndarray, target: int) -> tuple[np.ndarray, np.ndarray]:
     """Compact ``faces`` and decimate them to about ``target`` faces with fast-simplification.
@@ -44,7 +46,9 @@ def decimate(vertices: np.ndarray, faces: np.ndarray, target: int) -> tuple[np.n
         further without turning triangles over.
     """
     faces = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
-    faces = faces[(faces[:, 0] != faces[:, 1]) & (faces[:, 1] != faces[:, 2]) & (faces[:, 2] != faces[:, 0])]
+    proper = (faces[:, 0] != faces[:, 1]) & (faces[:, 1] != faces[:, 2]) & (faces[:, 2] != faces[:, 0])
+    if not proper.all():
+        faces = faces[proper]
     V, F = _compact(np.asarray(vertices, dtype=np.float64), faces)
     if len(F) <= target:
         return V, F
@@ -132,13 +136,42 @@ def _weld_short_edges(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarr
     """Collapse edges shorter than ``_WELD_FRACTION`` of the mean edge length into their means."""
     if len(faces) == 0:
         return vertices, faces
-    a, b = faces.ravel(), faces[:, [1, 2, 0]].ravel()
-    d = vertices[a] - vertices[b]
-    length = np.sqrt(np.einsum("ij,ij->i", d, d))
+    columns = [np.ascontiguousarray(vertices[:, k]) for k in range(3)]  # (n,) gathers beat (n, 3) ones
+    length = np.empty(3 * len(faces))
+    d = np.empty((min(len(faces), BLOCK_FACES), 3, 3))  # d[f, c] = corner c - corner c + 1 of face f
+    for block in blocks(len(faces)):
+        n = block.stop - block.start
+        for k, x in enumerate(columns):
+            corners = [x.take(faces[block, c]) for c in range(3)]
+            for c in range(3):
+                np.subtract(corners[c], corners[(c + 1) % 3], out=d[:n, c, k])
+        length[3 * block.start:3 * block.stop] = np.einsum("ij,ij->i", d[:n].reshape(-1, 3), d[:n].reshape(-1, 3))
+    np.sqrt(length, out=length)
     short = length < _WELD_FRACTION * length.mean()
     if not short.any():
         return vertices, faces
-    return _merge_connected(vertices, faces, a[short], b[short])
+    return _merge_connected(vertices, faces, *_edge_ends(faces, short.reshape(-1, 3)))
+
+
+def _edge_ends(faces: np.ndarray, chosen: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The two vertices of the edges where the (f, 3) bool ``chosen`` is true, ``chosen[f, c]``
+    naming the edge from corner ``c`` of face ``f`` to corner ``c + 1`` (grouped by corner)."""
+    index_type = np.int32 if len(faces) == 0 or faces.max() < 2**31 else np.int64
+    corners = [np.ascontiguousarray(faces[:, c], dtype=index_type) for c in range(3)]
+    masks = [np.ascontiguousarray(chosen[:, c]) for c in range(3)]
+    bounds = np.cumsum([0] + [int(np.count_nonzero(mask)) for mask in masks])
+    a, b = np.empty(bounds[-1], dtype=index_type), np.empty(bounds[-1], dtype=index_type)
+    for c, mask in enumerate(masks):
+        a[bounds[c]:bounds[c + 1]] = corners[c][mask]
+        b[bounds[c]:bounds[c + 1]] = corners[(c + 1) % 3][mask]
+    return a, b
+
+
+def _next_corners(faces: np.ndarray) -> np.ndarray:
+    """(f, 3) array of each face's corners 1, 2, 0: ``faces[:, [1, 2, 0]]`` without its slow gather."""
+    rolled = np.empty(faces.shape, dtype=faces.dtype)
+    rolled[:, :2], rolled[:, 2] = faces[:, 1:], faces[:, 0]
+    return rolled
 
 
 def _cluster_vertices(vertices: np.ndarray, faces: np.ndarray, n_faces: int) -> tuple[np.ndarray, np.ndarray]:
@@ -157,12 +190,17 @@ def _cluster_vertices(vertices: np.ndarray, faces: np.ndarray, n_faces: int) -> 
     h = np.sqrt(3.0 * area / max(n_faces, 1))
     if not h > 0:
         return vertices, faces
-    cell = np.floor((vertices - vertices.min(axis=0)) / h).astype(np.int64)
+    cell = vertices - vertices.min(axis=0)
+    cell /= h
+    cell = np.floor(cell, out=cell).astype(np.int64)
     dims = cell.max(axis=0) + 1
     cell_id = (cell[:, 0] * dims[1] + cell[:, 1]) * dims[2] + cell[:, 2]
-    i, j = faces.ravel(), faces[:, [1, 2, 0]].ravel()
-    inside = cell_id[i] == cell_id[j]
-    return _merge_connected(vertices, faces, i[inside], j[inside])
+    inside = np.empty(faces.shape, dtype=bool)  # inside[f, c]: the edge from corner c to corner c + 1
+    for block in blocks(len(faces)):
+        corner_cell = cell_id.take(faces[block])
+        inside[block] = corner_cell == _next_corners(corner_cell)
+    inside[:, 2] &= ~(inside[:, 0] & inside[:, 1])  # two edges already join a face's corners in one cell
+    return _merge_connected(vertices, faces, *_edge_ends(faces, inside))
 
 
 def _merge_connected(vertices: np.ndarray, faces: np.ndarray, a: np.ndarray,
@@ -172,16 +210,13 @@ def _merge_connected(vertices: np.ndarray, faces: np.ndarray, a: np.ndarray,
     Degenerate triangles are dropped; triangles left on the same three vertices are kept once,
     except that a pair of opposite orientations (a flat fin) goes altogether.
     """
-    import scipy.sparse as sp
-    from scipy.sparse.csgraph import connected_components
-
-    n = len(vertices)
-    graph = sp.csr_matrix((np.ones(len(a), dtype=np.int8), (a, b)), shape=(n, n))
-    n_groups, group = connected_components(graph, directed=False)
+    n_groups, group = _joined_groups(len(vertices), a, b)
     count = np.bincount(group, minlength=n_groups)
     V = np.stack([np.bincount(group, vertices[:, k], n_groups) for k in range(3)], axis=1) / count[:, None]
-    F = group[faces]
+    F = group.take(faces)
     F = F[(F[:, 0] != F[:, 1]) & (F[:, 1] != F[:, 2]) & (F[:, 2] != F[:, 0])]
+    if not _may_repeat(F):
+        return _compact(V, F)
     order = np.argsort(F, axis=1)
     key = np.take_along_axis(F, order, axis=1)
     # +1 when the sorted corners are a rotation of the triangle's own order, -1 otherwise
@@ -195,3 +230,36 @@ def _merge_connected(vertices: np.ndarray, faces: np.ndarray, a: np.ndarray,
     candidate = np.flatnonzero(parity[sort] == np.sign(net)[same])  # majority orientation
     first = candidate[np.unique(same[candidate], return_index=True)[1]]
     return _compact(V, F[np.sort(sort[first])])
+
+
+def _joined_groups(n: int, a: np.ndarray, b: np.ndarray) -> tuple[int, np.ndarray]:
+    """Connected components of ``n`` vertices joined by the edges ``(a, b)``: ``(count, (n,) labels)``,
+    numbered in the order of their lowest vertex.
+
+    The edges are packed ``(min, max)`` into int64s and sorted, which groups them by row and drops
+    repeats (each interior mesh edge comes twice) without scipy's duplicate summation.
+    """
+    from scipy.sparse import csr_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    shift = max(n - 1, 1).bit_length()
+    packed = np.minimum(a, b).astype(np.int64, copy=False)
+    packed <<= shift
+    packed |= np.maximum(a, b)
+    packed.sort()
+    packed = packed[np.r_[True, packed[1:] != packed[:-1]]] if len(packed) else packed
+    index_type = np.int32 if n < 2**31 else np.int64
+    indptr = np.zeros(n + 1, dtype=index_type)
+    np.cumsum(np.bincount(packed >> shift, minlength=n), out=indptr[1:])
+    packed &= (1 << shift) - 1
+    graph = csr_matrix((np.ones(len(packed)), packed.astype(index_type), indptr), shape=(n, n))
+    return connected_components(graph, directed=False)
+
+
+def _may_repeat(faces: np.ndarray) -> bool:
+    """False when no two triangles have the same three vertices (True may be a hash collision)."""
+    a, b, c = faces[:, 0], faces[:, 1], faces[:, 2]
+    low, high = np.minimum(a, b), np.maximum(a, b)
+    corners = [np.minimum(low, c), np.maximum(low, np.minimum(high, c)), np.maximum(high, c)]  # in order
+    key = np.sort(row_hashes(corners))
+    return bool(np.any(key[1:] == key[:-1]))

@@ -46,7 +46,8 @@ class DualGraph:
     Attributes
     ----------
     pairs : (e, 2) int64 array
-        Face pairs ``i < j``, each pair once (duplicate faces sharing several edges give one pair).
+        Face pairs ``i < j``, each pair once (duplicate faces sharing several edges give one pair),
+        sorted by ``(i, j)``.
     edge_vertices : (e, 2) int64 array
         The (welded) vertex ids of the shared mesh edge of each pair.
     n_faces : int
@@ -57,8 +58,15 @@ class DualGraph:
     n_faces: int
 
     def components(self) -> tuple[int, np.ndarray]:
-        """Connected components: ``(count, (m,) int labels)``."""
-        return connected_components(self.adjacency(), directed=False)
+        """Connected components: ``(count, (m,) int labels)``, numbered in the order of their lowest face."""
+        m = self.n_faces
+        index_type = np.int32 if m < 2**31 else np.int64
+        indptr = np.zeros(m + 1, dtype=index_type)
+        np.cumsum(np.bincount(self.pairs[:, 0], minlength=m), out=indptr[1:])
+        # each pair once, as (i, j): the pairs are sorted by i already, and undirected components
+        # need no symmetric pattern
+        upper = sp.csr_matrix((np.ones(len(self.pairs)), self.pairs[:, 1].astype(index_type), indptr), shape=(m, m))
+        return connected_components(upper, directed=False)
 
     def adjacency(self, weights: np.ndarray | None = None) -> sp.csr_matrix:
         """Symmetric (m, m) sparse matrix with ``weights`` (default 1) on the pairs.
@@ -83,14 +91,30 @@ class DualGraph:
         """
         m, e = self.n_faces, len(self.pairs)
         i, j = self.pairs[:, 0], self.pairs[:, 1]
-        rows, cols = np.concatenate([i, j]), np.concatenate([j, i])
-        pair_id = np.concatenate([np.arange(e), np.arange(e)])
-        key = rows * np.int64(max(m, 1)) + cols
-        order = np.argsort(key)
         index_type = np.int32 if m < 2**31 else np.int64
+        # the pairs are sorted by (i, j), so row r holds the pairs (i, r) in the order of i, then
+        # the pairs (r, j) in pair order; only the first part needs a sort (by j, stable)
+        below = _stable_order(j, m)
+        count_below, count_above = np.bincount(j, minlength=m), np.bincount(i, minlength=m)
         indptr = np.zeros(m + 1, dtype=index_type)
-        np.cumsum(np.bincount(rows, minlength=m), out=indptr[1:])
-        return indptr, cols[order].astype(index_type), pair_id[order]
+        np.cumsum(count_below + count_above, out=indptr[1:])
+        indices, entry_pair = np.empty(2 * e, dtype=index_type), np.empty(2 * e, dtype=np.int64)
+        above_at = np.arange(e) + np.cumsum(count_below).take(i)
+        indices[above_at], entry_pair[above_at] = j, np.arange(e)
+        below_at = np.arange(e) + (np.cumsum(count_above) - count_above).take(j.take(below))
+        indices[below_at], entry_pair[below_at] = i.take(below), below
+        return indptr, indices, entry_pair
+
+
+def _stable_order(keys: np.ndarray, n_keys: int) -> np.ndarray:
+    """The indices that sort ``keys``, non-negative integers below ``n_keys``, stably (equal keys
+    in index order): one sort of ``(key, index)`` packed in an int64 instead of a stable argsort."""
+    shift = max(len(keys) - 1, 0).bit_length()
+    if max(n_keys - 1, 0).bit_length() + shift > 63:
+        return np.argsort(keys, kind="stable")
+    packed = (keys.astype(np.int64) << shift) | np.arange(len(keys))
+    packed.sort()
+    return packed & ((1 << shift) - 1)
 
 
 def dual_graph(mesh: Mesh) -> DualGraph:
@@ -108,60 +132,88 @@ def dual_graph(mesh: Mesh) -> DualGraph:
     """
     F = mesh.welded_faces
     m = len(F)
-    a, b = F.ravel(), F[:, [1, 2, 0]].ravel()
-    lo, hi = np.minimum(a, b), np.maximum(a, b)
-    n_vertices = int(hi.max()) + 1 if len(hi) else 0
-    key = lo * n_vertices + hi
+    lo, hi, n_vertices = _half_edges(F)
+    key = lo.astype(np.int64)  # the edge (lo, hi) packed as lo * n_vertices + hi
+    key *= n_vertices
+    key += hi
     keep = lo != hi  # an edge of a degenerate face joining a vertex to itself
+    del lo, hi
     if keep.all():
         order = np.argsort(key)
-        sorted_faces = order // 3  # edge e belongs to face e // 3
+        key.sort()
     else:
         kept = np.flatnonzero(keep)
-        order = kept[np.argsort(key[kept])]
-        sorted_faces = order // 3
+        key = key[kept]
+        order = kept[np.argsort(key)]
+        key.sort()
     if len(order) == 0:
         return DualGraph(np.zeros((0, 2), np.int64), np.zeros((0, 2), np.int64), m)
-    key = key[order]
     starts = np.flatnonzero(np.r_[True, key[1:] != key[:-1]])
-    sizes = np.diff(np.r_[starts, len(key)])
+    sizes = np.diff(np.r_[starts, len(order)])
 
-    pairs, shared, group_size = [], [], []
-    counts = np.bincount(sizes)
-    for size in np.flatnonzero(counts[2:]) + 2:
+    first, second, shared, group_sizes = [], [], [], []
+    for size in np.flatnonzero(np.bincount(sizes)[2:]) + 2:
         group_starts = starts[sizes == size]
-        edge = np.stack(np.divmod(key[group_starts], n_vertices), axis=1)
         if size == 2:  # the manifold case
-            a, b = sorted_faces[group_starts], sorted_faces[group_starts + 1]
-            pairs.append(np.stack([np.minimum(a, b), np.maximum(a, b)], axis=1))
-            shared.append(edge)
+            shared.append(key.take(group_starts))
+            a = order.take(group_starts)
+            a //= 3  # half-edge 3 f + c belongs to face f
+            group_starts += 1
+            b = order.take(group_starts)
+            b //= 3
+            first.append(np.minimum(a, b))
+            second.append(np.maximum(a, b, out=b))
         else:
-            members = sorted_faces[group_starts[:, None] + np.arange(size)]
+            members = order[group_starts[:, None] + np.arange(size)] // 3
+            edge = np.stack(np.divmod(key.take(group_starts), n_vertices), axis=1)
             ring = _fan_ring(mesh.normalized.vertices, F, edge, members)
             nxt = np.roll(ring, -1, axis=1)
-            pairs.append(np.stack([np.minimum(ring, nxt).ravel(), np.maximum(ring, nxt).ravel()], axis=1))
-            shared.append(np.repeat(edge, size, axis=0))
-        group_size.append(np.full(len(pairs[-1]), size))
-    if not pairs:
+            first.append(np.minimum(ring, nxt).ravel())
+            second.append(np.maximum(ring, nxt).ravel())
+            shared.append(np.repeat(key.take(group_starts), size))
+        group_sizes.append((size, len(first[-1])))
+    del key, order, starts, sizes
+    if not first:
         return DualGraph(np.zeros((0, 2), np.int64), np.zeros((0, 2), np.int64), m)
-    pairs = np.concatenate(pairs) if len(pairs) > 1 else pairs[0]
-    shared = np.concatenate(shared) if len(shared) > 1 else shared[0]
-    valid = pairs[:, 0] != pairs[:, 1]
+    i, j, shared = (np.concatenate(x) if len(x) > 1 else x[0] for x in (first, second, shared))
+    valid = i != j
     if not valid.all():
-        pairs, shared = pairs[valid], shared[valid]
-        group_size = [np.concatenate(group_size)[valid]]
-    pair_key = pairs[:, 0] * np.int64(m) + pairs[:, 1]
+        i, j, shared = i[valid], j[valid], shared[valid]
+    pair_key = i * np.int64(m)  # the pair (i, j) packed as i * m + j
+    pair_key += j
     order = np.argsort(pair_key)
-    pair_key = pair_key[order]
-    repeated = pair_key[1:] == pair_key[:-1]
-    if repeated.any():
+    sorted_keys = pair_key.take(order)
+    if (sorted_keys[1:] == sorted_keys[:-1]).any():
         # faces sharing several edges (duplicate faces): keep the shared edge of the smallest
         # edge group, then the lowest edge
-        size = np.concatenate(group_size)
-        order = np.lexsort((shared[:, 1], shared[:, 0], size, pairs[:, 1], pairs[:, 0]))
-        pair_key = pairs[order, 0] * np.int64(m) + pairs[order, 1]
-        order = order[np.r_[True, pair_key[1:] != pair_key[:-1]]]
-    return DualGraph(pairs[order], shared[order], m)
+        size = np.repeat(*zip(*group_sizes))[valid]
+        u, v = np.divmod(shared, n_vertices)
+        order = np.lexsort((v, u, size, j, i))
+        sorted_keys = pair_key.take(order)
+        first_of_pair = np.r_[True, sorted_keys[1:] != sorted_keys[:-1]]
+        order, sorted_keys = order[first_of_pair], sorted_keys[first_of_pair]
+    return DualGraph(_unpack(sorted_keys, m), _unpack(shared.take(order), n_vertices), m)
+
+
+def _half_edges(faces: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
+    """``(lo, hi, n)``: the lower and higher vertex of every half-edge, half-edge ``3 f + c``
+    joining corners ``c`` and ``c + 1`` of face ``f`` (int32 when the vertex ids fit), and one more
+    than the highest vertex id."""
+    n_vertices = int(faces.max()) + 1 if len(faces) else 0
+    index_type = np.int32 if n_vertices < 2**31 else np.int64
+    a = faces.astype(index_type, order="C")
+    b = np.empty_like(a)
+    b[:, :2], b[:, 2] = a[:, 1:], a[:, 0]
+    hi = np.maximum(a, b)
+    return np.minimum(a, b, out=a).ravel(), hi.ravel(), n_vertices
+
+
+def _unpack(packed: np.ndarray, base: int) -> np.ndarray:
+    """(len(packed), 2) int64 array of ``divmod(packed, base)``."""
+    out = np.empty((len(packed), 2), dtype=np.int64)
+    np.floor_divide(packed, base, out=out[:, 0])
+    np.remainder(packed, base, out=out[:, 1])
+    return out
 
 
 def _fan_ring(vertices: np.ndarray, faces: np.ndarray, edge: np.ndarray, members: np.ndarray) -> np.ndarray:

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from functools import cached_property
-from typing import Any
+from typing import Any, Iterator
 
 import numpy as np
 
@@ -21,6 +21,9 @@ from .validation import parse_bytes
 #: ``2**-SAFE_SCALE_EXPONENT`` are segmented rescaled (:attr:`Mesh.normalized`): products of four
 #: lengths (squared areas, say) then stay far from float64's overflow and underflow.
 SAFE_SCALE_EXPONENT = 64
+
+#: Faces per block of the per-face computations that would make large temporaries (:func:`blocks`).
+BLOCK_FACES = 1 << 16
 
 #: Peak memory per face of segmenting a large mesh at the default (multiresolution) settings,
 #: measured for loading, decimation, the dual graph and the k-d tree; the default face limit
@@ -57,32 +60,33 @@ class Mesh:
         return len(self.faces)
 
     @cached_property
-    def _face_corners(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        V, F = self.vertices, self.faces
-        return V[F[:, 0]], V[F[:, 1]], V[F[:, 2]]
-
-    @cached_property
-    def _cross(self) -> np.ndarray:
-        a, b, c = self._face_corners
-        return np.cross(b - a, c - a)
+    def _geometry(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(cross, centroids)``: (m, 3) float64 ``(b - a) x (c - a)`` (twice the area vector) and
+        ``(a + b + c) / 3`` of each triangle ``(a, b, c)``."""
+        return face_geometry(self.vertices, self.faces)
 
     @cached_property
     def face_areas(self) -> np.ndarray:
         """(m,) float64 triangle areas (length unit squared)."""
-        return 0.5 * np.linalg.norm(self._cross, axis=1)
+        cross, areas = self._geometry[0], np.empty(self.n_faces)
+        for block in blocks(self.n_faces):
+            areas[block] = 0.5 * np.linalg.norm(cross[block], axis=1)
+        return areas
 
     @cached_property
     def face_normals(self) -> np.ndarray:
         """(m, 3) float64 unit normals; zero for degenerate (zero-area) triangles."""
-        norm = 2.0 * self.face_areas
-        safe = np.where(norm > 0, norm, 1.0)
-        return np.where(norm[:, None] > 0, self._cross / safe[:, None], 0.0)
+        cross, normals = self._geometry[0], np.empty((self.n_faces, 3))
+        for block in blocks(self.n_faces):
+            norm = 2.0 * self.face_areas[block]
+            safe = np.where(norm > 0, norm, 1.0)
+            normals[block] = np.where(norm[:, None] > 0, cross[block] / safe[:, None], 0.0)
+        return normals
 
-    @cached_property
+    @property
     def face_centroids(self) -> np.ndarray:
         """(m, 3) float64 triangle centroids."""
-        a, b, c = self._face_corners
-        return (a + b + c) / 3.0
+        return self._geometry[1]
 
     @property
     def normalized(self) -> Mesh:
@@ -106,20 +110,14 @@ class Mesh:
 
     @cached_property
     def welded_faces(self) -> np.ndarray:
-        """(m, 3) int64 faces with vertices at identical positions merged.
+        """(m, 3) int64 faces with the vertices at identical positions merged, each into the lowest
+        index at its position (``faces`` itself when no two vertices share a position).
 
         Connectivity (dual graph, components) is computed on these, so that triangle soups such
         as STL files or meshes with duplicated vertices are still connected surfaces.
         """
-        V = self.vertices
-        order = np.lexsort(V.T[::-1])
-        sorted_v = V[order]
-        new_group = np.ones(len(V), dtype=bool)
-        new_group[1:] = np.any(sorted_v[1:] != sorted_v[:-1], axis=1)
-        first_of_group = order[new_group]
-        representative = np.empty(len(V), dtype=np.int64)
-        representative[order] = first_of_group[np.cumsum(new_group) - 1]
-        return representative[self.faces]
+        representative = _lowest_index_at_position(self.vertices)
+        return self.faces if representative is None else representative[self.faces]
 
     def to_source(self, per_triangle: np.ndarray) -> np.ndarray:
         """Map per-triangle values to per-source-face values.
@@ -186,6 +184,90 @@ def from_arrays(vertices: Any, faces: Any, name: str = "<array>") -> Mesh:
     return mesh
 
 
+def face_geometry(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Cross products and centroids of triangles, as :attr:`Mesh.face_areas` and
+    :attr:`Mesh.face_centroids` use them.
+
+    Parameters
+    ----------
+    vertices : (n, 3) float64 array
+    faces : (m, 3) int array
+
+    Returns
+    -------
+    cross : (m, 3) float64 array
+        ``(b - a) x (c - a)`` of each triangle ``(a, b, c)``, with ``np.cross``'s products and
+        differences (the same bits).
+    centroids : (m, 3) float64 array
+        ``(a + b + c) / 3``.
+    """
+    m = len(faces)
+    cross, centroids = np.empty((m, 3)), np.empty((m, 3))
+    columns = [np.ascontiguousarray(vertices[:, k]) for k in range(3)]  # (n,) gathers beat (n, 3) ones
+    for block in blocks(m):
+        u, v = [], []
+        for k, x in enumerate(columns):
+            a, b, c = (x.take(faces[block, corner]) for corner in range(3))
+            np.add(a, b, out=centroids[block, k])
+            centroids[block, k] += c
+            centroids[block, k] /= 3.0
+            u.append(np.subtract(b, a, out=b))
+            v.append(np.subtract(c, a, out=c))
+        for k, (i, j) in enumerate([(1, 2), (2, 0), (0, 1)]):  # np.cross's products and differences
+            np.multiply(u[i], v[j], out=cross[block, k])
+            cross[block, k] -= u[j] * v[i]
+    return cross, centroids
+
+
+def row_hashes(columns: list[np.ndarray]) -> np.ndarray:
+    """(n,) int64 hash of the rows of up to three (n,) integer columns: equal rows, equal hashes
+    (for sorting into groups that an exact comparison then confirms)."""
+    key = np.zeros(len(columns[0]), dtype=np.uint64)
+    for column, multiplier in zip(columns, _HASH_MULTIPLIERS, strict=False):
+        key ^= column.astype(np.uint64, copy=False)
+        key ^= key >> np.uint64(31)  # high bits into low ones: float bits often end in zeros
+        key *= multiplier  # wraps around
+    key ^= key >> np.uint64(29)
+    return key.view(np.int64)
+
+
+def blocks(n: int) -> Iterator[slice]:
+    """Slices of ``BLOCK_FACES`` over ``range(n)``: per-face computations made a block at a time
+    keep their temporaries in the cache (and out of the peak memory)."""
+    return (slice(start, min(start + BLOCK_FACES, n)) for start in range(0, n, BLOCK_FACES))
+
+
+#: Odd 64-bit multipliers of :func:`row_hashes`.
+_HASH_MULTIPLIERS = (np.uint64(0x9E3779B97F4A7C15), np.uint64(0xBF58476D1CE4E5B9), np.uint64(0x94D049BB133111EB))
+
+
+def _lowest_index_at_position(vertices: np.ndarray) -> np.ndarray | None:
+    """(n,) int64 lowest index of the vertices at each vertex's position (coordinates equal as
+    floats: ``-0.0 == 0.0``), or None when no two vertices share a position.
+
+    Positions are hashed and only the vertices whose hash is repeated are sorted, so a mesh
+    without duplicates costs one sort of n integers instead of a lexicographic sort of n rows.
+    """
+    n = len(vertices)
+    bits = (np.asarray(vertices, dtype=np.float64) + 0.0).view(np.uint64)  # -0.0 + 0.0 is 0.0: equal bits
+    key = row_hashes([bits[:, 0], bits[:, 1], bits[:, 2]])
+    ordered = np.sort(key)
+    repeated = ordered[1:][ordered[1:] == ordered[:-1]]
+    if len(repeated) == 0:
+        return None
+    candidates = np.flatnonzero(np.isin(key, repeated))
+    subset = vertices[candidates]
+    order = np.lexsort(subset.T[::-1])
+    sorted_v = subset[order]
+    new_group = np.ones(len(subset), dtype=bool)
+    new_group[1:] = np.any(sorted_v[1:] != sorted_v[:-1], axis=1)
+    lowest = np.empty(len(subset), dtype=np.int64)
+    lowest[order] = order[new_group][np.cumsum(new_group) - 1]
+    representative = np.arange(n, dtype=np.int64)
+    representative[candidates] = candidates[lowest]
+    return representative
+
+
 def scale_exponent(vertices: np.ndarray) -> int:
     """The power of two that rescales ``vertices`` when their scale is unsafe, else 0.
 
@@ -218,12 +300,17 @@ def non_integer(indices: np.ndarray) -> np.ndarray:
 def check_not_degenerate(mesh: Mesh) -> None:
     """Refuse a mesh whose faces all have zero area, measured at a safe scale (:attr:`Mesh.normalized`).
 
+    A first block of faces is measured on its own: a mesh with an area there costs no more.
+
     Raises
     ------
     MeshError
     """
-    if not np.any(mesh.normalized.face_areas > 0):
-        raise MeshError(f"{mesh.name}: all {mesh.n_source_faces} faces are degenerate (zero area)")
+    safe = mesh.normalized
+    cross, _ = face_geometry(safe.vertices, safe.faces[:BLOCK_FACES])
+    if np.any(np.linalg.norm(cross, axis=1) > 0) or np.any(safe.face_areas > 0):
+        return
+    raise MeshError(f"{mesh.name}: all {mesh.n_source_faces} faces are degenerate (zero area)")
 
 
 def check_vertices_and_indices(V: np.ndarray, F: np.ndarray, name: str,

@@ -81,7 +81,7 @@ def build_proxy(mesh: Mesh, graph: DualGraph, target_faces: int, min_region_frac
     kept = area >= min_region_fraction * area.sum()
     kept[np.argmax(area)] = True
     order = np.argsort(component, kind="stable")
-    starts = np.searchsorted(component[order], np.arange(n_components + 1))
+    starts = np.r_[0, np.cumsum(np.bincount(component, minlength=n_components))]
     budget = target_faces * area / area[kept].sum()
 
     vertices, faces, nearest = [], [], np.empty(mesh.n_faces, dtype=np.int64)

@@ -143,7 +143,10 @@ def read_ply(head: bytes, handle: IO[bytes], size: int, name: str) -> tuple[np.n
         order = "<" if fmt.endswith("little_endian") else ">"
         parsed, end = _read_ply_binary(handle, offset, size, elements, order, name)
         check_trailing(handle, end, size, name, declared)
-    vertices = np.stack([np.asarray(parsed["vertex"][axis]) for axis in "xyz"], axis=1).astype(np.float64)
+    vertex = parsed["vertex"]
+    vertices = np.empty((len(vertex["x"]), 3))
+    for k, axis in enumerate("xyz"):
+        vertices[:, k] = vertex[axis]
     return vertices, parsed["face"]
 
 
@@ -321,7 +324,8 @@ def _read_at(handle: IO[bytes], offset: int, n_bytes: int, name: str, needed: in
 
 
 def _integer_indices(indices: np.ndarray, name: str, counts: np.ndarray | None = None) -> np.ndarray:
-    """``indices`` as int64, refusing stored floats that are not integers (never truncated).
+    """``indices`` as integers: stored integers as they are (no copy; :func:`._polygons.from_polygons`
+    makes them int64), stored floats as int64, refusing those that are not integers (never truncated).
 
     ``indices`` holds one row per face, or, with ``counts`` (corners per face), all faces' indices in one row.
     """
@@ -331,7 +335,7 @@ def _integer_indices(indices: np.ndarray, name: str, counts: np.ndarray | None =
         face = first // indices.shape[1] if counts is None else int(np.searchsorted(np.cumsum(counts), first, "right"))
         raise MeshError(f"{name}: face {face} has a vertex index that is not an integer "
                         f"({float(indices.reshape(-1)[first])!r})")
-    return indices.astype(np.int64)
+    return indices if bad is None else indices.astype(np.int64)
 
 
 def write_labelled_ply(path: str | os.PathLike, mesh: Mesh, labels: np.ndarray) -> None:
