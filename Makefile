@@ -61,6 +61,7 @@ experiments: install
 	$(BIN)/python experiments/figures.py
 	$(BIN)/python experiments/ablation.py
 	$(BIN)/python experiments/large_meshes.py
+	$(BIN)/python experiments/real_meshes.py
 	$(BIN)/python experiments/batch_benchmark.py --repeats 2
 
 clean:
