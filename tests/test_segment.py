@@ -227,3 +227,45 @@ def test_small_components_do_not_take_factors_from_the_body():
     assert len(np.unique(result.labels[len(body.faces):])) == 1
     assert result.n_regions == 7 and "components" in result.summary()["more_regions"]
     assert result.summary()["component_ranks"] in ([6, 0], [0, 6])
+
+
+def _shared_meshes() -> list[str]:
+    from conftest import DATA
+
+    names = sorted(f"meshes/{p.name}" for p in (DATA / "meshes").glob("*")) if (DATA / "meshes").is_dir() else []
+    names += sorted(f"psb/off/{p.name}" for p in (DATA / "psb" / "off").glob("*.off")) if (DATA / "psb").is_dir() else []
+    return names or ["meshes/<absent>"]
+
+
+@pytest.mark.parametrize("name", _shared_meshes())
+def test_proxy_pieces_of_a_component_cost_no_factor(name):
+    """Decimation can split a connected component (it does on the ogre: its 5 % loincloth comes out
+    in three pieces); the pieces beyond the largest one of each mesh component get no factor of
+    their own at k = 4..8, so they never take the rank from the parts."""
+    from conftest import shared_file
+
+    from multinmf.factorize import allot_rank
+    from multinmf.formats import load_mesh
+    from multinmf.graph import dual_graph
+    from multinmf.multires import build_proxy
+    from multinmf.params import DEFAULTS
+
+    mesh = load_mesh(shared_file(name)).normalized
+    graph = dual_graph(mesh)
+    _, component = graph.components()
+    proxy = build_proxy(mesh, graph, DEFAULTS["proxy_faces"], DEFAULTS["min_region_fraction"])
+    n_pieces, piece = dual_graph(proxy.mesh).components()
+    area = np.bincount(component, weights=mesh.face_areas)
+    kept = (area >= DEFAULTS["min_region_fraction"] * area.sum())[component] | (component == np.argmax(area))
+    source = np.zeros(proxy.mesh.n_faces, dtype=np.int64)
+    source[proxy.nearest[kept]] = component[kept]  # the mesh component each proxy face stands for
+    piece_area = np.bincount(piece, weights=proxy.mesh.face_areas, minlength=n_pieces)
+    piece_source = source[np.unique(piece, return_index=True)[1]]
+    largest = {}
+    for p in np.argsort(-piece_area, kind="stable"):
+        largest.setdefault(int(piece_source[p]), int(p))
+    extra = np.ones(n_pieces, dtype=bool)
+    extra[list(largest.values())] = False
+    for k in range(4, 9):
+        ranks = allot_rank(piece_area, np.bincount(piece, minlength=n_pieces), k)
+        assert ranks[extra].sum() == 0, (k, ranks[extra])
