@@ -23,7 +23,7 @@ import numpy as np
 from .errors import MultinmfError, ParameterError, failure_message
 from .fileio import atomic_open
 from .formats import load_mesh
-from .formats.seg import read_seg
+from .formats.seg import read_seg_of
 from .mesh import Mesh
 from .metrics import compare
 
@@ -86,7 +86,7 @@ def mean_scores(scores: list[dict[str, float | None]]) -> dict[str, float | None
 
 def human_scores(model: Model, mesh: Mesh) -> dict[str, float | None]:
     """Leave-one-out score of the model's human segmentations against each other."""
-    humans = [_source_labels(mesh, read_seg(path), path) for path in model.seg_paths]
+    humans = [read_seg_of(path, mesh)[mesh.face_origin] for path in model.seg_paths]
     pairs = [compare(mesh.vertices, mesh.faces, a, b)
              for i, a in enumerate(humans) for j, b in enumerate(humans) if i != j]
     return mean_scores(pairs)
@@ -118,10 +118,10 @@ def evaluate_model(model: Model, run: SegmentFn) -> dict[str, Any]:
         human segment counts, ``"min-max"``), the metrics, ``seconds``.
     """
     mesh = load_mesh(model.mesh_path)
-    humans = [read_seg(path) for path in model.seg_paths]
+    humans = [read_seg_of(path, mesh) for path in model.seg_paths]  # all checked before the run
     if not humans:
         raise MultinmfError(f"{model.mesh_path}: no human segmentations found")
-    truths = [_source_labels(mesh, human, path) for human, path in zip(humans, model.seg_paths)]  # before the run
+    truths = [human[mesh.face_origin] for human in humans]
     counts = [len(np.unique(h)) for h in humans]
     start = time.perf_counter()
     results = run(mesh, sorted(set(counts)))

@@ -37,6 +37,9 @@ ANGULAR_TERMS = ("angle", "cosine")
 #: pipeline's defaults, :class:`multinmf.params.Params`).
 DELTA = 0.03
 ETA = 0.15
+#: Edges whose faces' normals differ by more than this many degrees are sharp creases (crease
+#: snapping in :mod:`multinmf.labels`, the crease figure of :mod:`multinmf.metrics`).
+CREASE_ANGLE = 30.0
 
 
 @dataclass(frozen=True, eq=False)

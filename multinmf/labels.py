@@ -15,7 +15,7 @@ import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components, dijkstra
 from scipy.spatial import cKDTree
 
-from .graph import ETA, DualGraph, local_distances, shared_edge_lengths
+from .graph import CREASE_ANGLE, ETA, DualGraph, local_distances, shared_edge_lengths
 from .mesh import Mesh
 
 #: Default smallest region, as a fraction of the surface area (the pipeline's
@@ -282,11 +282,10 @@ def _dense(labels: np.ndarray) -> tuple[np.ndarray, int]:
     return dense.ravel().astype(np.int64), len(uniques)
 
 
-#: :func:`snap_to_creases`: edges sharper than this many degrees are creases ...
-CREASE_ANGLE = 30.0
-#: ... and a mesh is made of crease-bounded patches when its largest patch holds at most this
-#: fraction of the area (CAD parts: 0.16-0.34 on the shared benchmark's mechanical models and
-#: 0.26 on the fandisk; scans and figures: 0.71 and more, a smooth surface being one patch).
+#: :func:`snap_to_creases`: a mesh is made of crease-bounded patches when its largest patch holds
+#: at most this fraction of the area (CAD parts: 0.16-0.34 on the shared benchmark's mechanical
+#: models and 0.26 on the fandisk; scans and figures: 0.71 and more, a smooth surface being one
+#: patch).
 MAX_PATCH_FRACTION = 0.5
 
 
@@ -353,14 +352,14 @@ def snap_to_creases(labels: np.ndarray, mesh: Mesh, graph: DualGraph, reach: flo
 
 def _distance_from_creases(mesh: Mesh, graph: DualGraph, smooth: np.ndarray, limit: float) -> np.ndarray:
     """(m,) distance of every face's centroid from the nearest crease, along the faces (inf past ``limit``)."""
-    i, j = graph.pairs[smooth].T
     on_crease = np.zeros(mesh.n_faces, dtype=bool)
     on_crease[graph.pairs[~smooth].ravel()] = True
+    if not on_crease.any():
+        return np.full(mesh.n_faces, np.inf)
+    i, j = graph.pairs[smooth].T
     c = mesh.face_centroids
     step = np.linalg.norm(c[i] - c[j], axis=1) + np.finfo(float).tiny  # scipy drops zero weights
     adjacency = sp.coo_matrix((step, (i, j)), shape=(mesh.n_faces, mesh.n_faces)).tocsr()
-    if not on_crease.any():
-        return np.full(mesh.n_faces, np.inf)
     return dijkstra(adjacency, directed=False, indices=np.flatnonzero(on_crease), min_only=True, limit=limit)
 
 

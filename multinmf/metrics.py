@@ -28,6 +28,7 @@ import scipy.sparse as sp
 from scipy.sparse.csgraph import dijkstra
 
 from .errors import ParameterError
+from .graph import CREASE_ANGLE
 
 __all__ = [
     "compare",
@@ -348,7 +349,7 @@ def compare(
 # sharp creases, and how jagged it is.
 
 
-def crease_fraction(V: npt.ArrayLike, F: npt.ArrayLike, labels: npt.ArrayLike, angle: float = 30.0) -> float:
+def crease_fraction(V: npt.ArrayLike, F: npt.ArrayLike, labels: npt.ArrayLike, angle: float = CREASE_ANGLE) -> float:
     """Fraction of the boundary length on edges with a dihedral angle above ``angle`` degrees.
 
     The boundary is the set of mesh edges between two faces with different labels (``F`` should

@@ -147,8 +147,6 @@ class OutputSet:
         A directory for one mesh per region.
     png : Path, optional
         A picture: several views, one colour per region (:func:`multinmf.render.render_png`).
-    up : str, optional
-        The picture's up axis (``"x"``, ``"y"`` or ``"z"``; guessed when None).
     """
 
     ply: Path
@@ -157,7 +155,6 @@ class OutputSet:
     memberships: Path | None = None
     split_dir: Path | None = None
     png: Path | None = None
-    up: str | None = None
 
     def for_k(self, k: int) -> "OutputSet":
         """The set for one k of several: ``OUT_k4.ply``, ``OUT_k4.seg``, ..., ``SPLIT_DIR/k4``."""
@@ -168,8 +165,7 @@ class OutputSet:
             return path.with_name(f"{path.stem}_k{k}{path.suffix}")
 
         return OutputSet(with_k(self.ply), with_k(self.seg), with_k(self.json), with_k(self.memberships),
-                         None if self.split_dir is None else Path(self.split_dir) / f"k{k}", with_k(self.png),
-                         self.up)
+                         None if self.split_dir is None else Path(self.split_dir) / f"k{k}", with_k(self.png))
 
     def files(self) -> list[Path]:
         """Every output file (not standard output, not the split directory)."""
@@ -177,12 +173,11 @@ class OutputSet:
 
     def describe(self) -> dict[str, str]:
         """The outputs by kind, for JSON summaries."""
-        return {kind: str(path) for kind, path in dataclasses.asdict(self).items()
-                if path is not None and kind != "up"}
+        return {kind: str(path) for kind, path in dataclasses.asdict(self).items() if path is not None}
 
 
 def write_outputs(outputs: OutputSet, mesh: Mesh, result: Any, extra: dict[str, Any],
-                  load_seconds: float) -> dict[str, Any]:
+                  load_seconds: float, up: str | None = None) -> dict[str, Any]:
     """Write one segmentation's files, the JSON summary last, and return that summary.
 
     Parameters
@@ -195,6 +190,8 @@ def write_outputs(outputs: OutputSet, mesh: Mesh, result: Any, extra: dict[str, 
         Entries added to :meth:`Segmentation.summary` (e.g. the input's path).
     load_seconds : float
         Seconds spent loading the mesh, reported first among the timings.
+    up : {"x", "y", "z"}, optional
+        The up axis of ``outputs.png`` (guessed when None).
 
     Returns
     -------
@@ -208,7 +205,7 @@ def write_outputs(outputs: OutputSet, mesh: Mesh, result: Any, extra: dict[str, 
     if outputs.memberships is not None:
         write_memberships(outputs.memberships, result.memberships)
     if outputs.png is not None:
-        render_png(outputs.png, mesh, result.labels, up=outputs.up,
+        render_png(outputs.png, mesh, result.labels, up=up,
                    caption=caption_text(mesh, result.labels, result.n_segments))
     if outputs.split_dir is not None:
         write_segment_meshes(outputs.split_dir, mesh, result.labels, Path(outputs.ply).stem, Path(outputs.ply).suffix)

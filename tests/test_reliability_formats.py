@@ -14,7 +14,7 @@ import trimesh
 from multinmf import datasets, segment
 from multinmf.errors import MeshError
 from multinmf.formats import load_mesh
-from multinmf.formats.ply import write_labelled_ply
+from multinmf.formats import write_labelled_mesh
 from multinmf.mesh import from_arrays
 from multinmf.metrics import rand_index_error
 
@@ -163,7 +163,7 @@ def test_extreme_finite_scales_segment_as_scale_one(tmp_path):
             V = shape.vertices * scale
             labels[scale] = segment(V, shape.faces, 5, proxy_faces=300).labels
             mesh = from_arrays(V, shape.faces)
-            write_labelled_ply(tmp_path / "out.ply", mesh, labels[scale])
+            write_labelled_mesh(tmp_path / "out.ply", mesh, labels[scale])
             np.testing.assert_allclose(load_mesh(tmp_path / "out.ply").vertices, V, rtol=1e-6)  # float32 at scale 1
     for scale in (1e300, 1e-300):
         assert rand_index_error(labels[scale], labels[1.0]) < 0.01

@@ -16,8 +16,8 @@ from multinmf.cli import main
 from multinmf.colors import label_colors
 from multinmf.datasets import make
 from multinmf.errors import MeshError, ParameterError
-from multinmf.formats import load_mesh
-from multinmf.formats.ply import read_face_labels, write_labelled_ply, write_ply
+from multinmf.formats import load_mesh, write_labelled_mesh
+from multinmf.formats.ply import read_face_labels, write_ply
 from multinmf.formats.seg import write_seg
 from multinmf.mesh import from_arrays
 from multinmf.viewer import THREE_MODULES, write_viewer
@@ -146,7 +146,7 @@ def test_bad_labels_are_refused(starfish, tmp_path, labels, message):
 
 def test_face_labels_are_read_back_from_a_labelled_ply(starfish, tmp_path):
     mesh, labels = starfish
-    write_labelled_ply(tmp_path / "labelled.ply", mesh, labels)
+    write_labelled_mesh(tmp_path / "labelled.ply", mesh, labels)
     np.testing.assert_array_equal(read_face_labels(tmp_path / "labelled.ply"), labels)
     write_ply(tmp_path / "plain.ply", mesh.vertices, mesh.faces)
     assert read_face_labels(tmp_path / "plain.ply") is None
@@ -172,7 +172,7 @@ def test_view_command_writes_one_page_for_several_seg_files(starfish, tmp_path, 
 
 def test_view_command_reads_the_labels_of_a_segment_ply(starfish, tmp_path, capsys):
     mesh, labels = starfish
-    write_labelled_ply(tmp_path / "seg.ply", mesh, labels)
+    write_labelled_mesh(tmp_path / "seg.ply", mesh, labels)
     assert main(["view", str(tmp_path / "seg.ply"), "-o", str(tmp_path / "seg.html"), "--quiet"]) == 0
     assert capsys.readouterr().err == ""
     labeling = page_data(tmp_path / "seg.html")["labelings"][0]

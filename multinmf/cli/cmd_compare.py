@@ -6,8 +6,6 @@ import argparse
 from pathlib import Path
 from typing import Any
 
-from ..errors import MultinmfError
-
 
 def add_parser(commands: Any) -> argparse.ArgumentParser:
     cmp_ = commands.add_parser("compare", help="benchmark metrics of two segmentations of a mesh")
@@ -21,17 +19,14 @@ def add_parser(commands: Any) -> argparse.ArgumentParser:
 def run(args: argparse.Namespace) -> int:
     from ..fileio import check_output_paths
     from ..formats import load_mesh
-    from ..formats.seg import read_seg
+    from ..formats.seg import read_seg_of
     from ..metrics import compare
     from ..outputs import write_json
 
     if args.json not in (None, "-"):
         check_output_paths([args.json], args.mesh)
     mesh = load_mesh(args.mesh)
-    labels_a, labels_b = read_seg(args.seg_a), read_seg(args.seg_b)
-    for path, labels in ((args.seg_a, labels_a), (args.seg_b, labels_b)):
-        if len(labels) != mesh.n_source_faces:
-            raise MultinmfError(f"{path}: {len(labels)} labels for {mesh.n_source_faces} faces of {args.mesh}")
+    labels_a, labels_b = read_seg_of(args.seg_a, mesh), read_seg_of(args.seg_b, mesh)
     if mesh.n_source_faces != mesh.n_faces:
         labels_a, labels_b = labels_a[mesh.face_origin], labels_b[mesh.face_origin]
     scores = compare(mesh.vertices, mesh.faces, labels_a, labels_b)

@@ -9,7 +9,7 @@ from pathlib import Path
 from typing import Any
 
 from ..errors import MultinmfError, ParameterError
-from .options import add_up_option, positive_int
+from .options import add_up_option, check_picture_path, positive_int
 
 
 def add_parser(commands: Any) -> argparse.ArgumentParser:
@@ -33,15 +33,15 @@ def add_parser(commands: Any) -> argparse.ArgumentParser:
 
 
 def run(args: argparse.Namespace) -> int:
-    from ..fileio import check_output_paths, check_suffix
+    from ..fileio import check_output_paths
     from ..formats import load_mesh
     from ..formats.seg import read_seg
     from ..mesh import face_limit
     from ..params import DEFAULTS
-    from ..render import MAX_WIDTH, MIN_WIDTH, PNG_SUFFIXES, render_png, triangle_labels
+    from ..render import MAX_WIDTH, MIN_WIDTH, render_png, triangle_labels
 
     log = (lambda msg: None) if args.quiet else (lambda msg: print(msg, file=sys.stderr))
-    check_suffix(args.output, PNG_SUFFIXES, "a picture (.png)")
+    check_picture_path(args.output)
     if not MIN_WIDTH <= args.width <= MAX_WIDTH:
         raise ParameterError(f"--width must be from {MIN_WIDTH} to {MAX_WIDTH} pixels, got {args.width}")
     check_output_paths([args.output], args.mesh)

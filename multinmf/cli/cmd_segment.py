@@ -11,8 +11,8 @@ from typing import Any
 
 from ..errors import MultinmfError, ParameterError
 from ..outputs import OutputSet
-from .options import (add_pipeline_options, add_scheduler_arguments, add_up_option, cluster_security, k_values, pipeline_params,
-                      positive_int)
+from .options import (add_pipeline_options, add_scheduler_arguments, add_up_option, check_page_path,
+                      check_picture_path, cluster_security, k_values, pipeline_params, positive_int)
 
 
 def add_parser(commands: Any) -> argparse.ArgumentParser:
@@ -46,7 +46,7 @@ def add_parser(commands: Any) -> argparse.ArgumentParser:
 
 
 def _output_sets(args: argparse.Namespace) -> list[OutputSet]:
-    outputs = OutputSet(args.output, args.seg, args.json, args.memberships, args.split_dir, args.png, args.up)
+    outputs = OutputSet(args.output, args.seg, args.json, args.memberships, args.split_dir, args.png)
     return [outputs] if len(args.k) == 1 else [outputs.for_k(k) for k in args.k]
 
 
@@ -55,14 +55,10 @@ def _check_outputs(args: argparse.Namespace, output_sets: list[OutputSet]) -> No
     from ..formats import check_output_format
     from ..outputs import check_split_dir
 
-    from ..fileio import check_suffix
-    from ..render import PNG_SUFFIXES
-    from ..viewer import HTML_SUFFIXES
-
     if args.png is not None:
-        check_suffix(args.png, PNG_SUFFIXES, "a picture (.png)")
+        check_picture_path(args.png)
     if args.html is not None:
-        check_suffix(args.html, HTML_SUFFIXES, "a page (.html)")
+        check_page_path(args.html)
     files = [path for outputs in output_sets for path in outputs.files()]
     files += [args.html] if args.html is not None else []
     check_output_paths(files, args.input)
@@ -120,7 +116,7 @@ def run(args: argparse.Namespace) -> int:
                 "threads": args.threads, "max_faces": max_faces}
     with staged_outputs():  # every output file appears, or none does
         for result, outputs in zip(results, output_sets):
-            write_outputs(outputs, mesh, result, run_info, load_seconds)
+            write_outputs(outputs, mesh, result, run_info, load_seconds, args.up)
             log(f"k={result.n_segments}: {result.n_regions} regions -> {outputs.ply}")
             if "fewer_regions" in result.info:
                 log(f"warning: k={result.n_segments} gave fewer regions: {result.info['fewer_regions']}")

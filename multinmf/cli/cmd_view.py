@@ -10,6 +10,8 @@ from typing import Any
 import numpy as np
 
 from ..errors import MultinmfError
+from .options import check_page_path
+
 
 def add_parser(commands: Any) -> argparse.ArgumentParser:
     view = commands.add_parser("view", help="write an HTML page showing a mesh's segmentations (works offline)")
@@ -24,11 +26,11 @@ def add_parser(commands: Any) -> argparse.ArgumentParser:
 
 
 def run(args: argparse.Namespace) -> int:
-    from ..fileio import check_output_paths, check_suffix
+    from ..fileio import check_output_paths
     from ..formats import load_mesh
-    from ..viewer import HTML_SUFFIXES, write_viewer
+    from ..viewer import write_viewer
 
-    check_suffix(args.output, HTML_SUFFIXES, "a page (.html)")
+    check_page_path(args.output)
     check_output_paths([args.output], args.mesh)
     mesh = load_mesh(args.mesh)
     labelings = [_seg_labeling(path, mesh) for path in args.segs] or [_ply_labeling(args.mesh)]
@@ -40,11 +42,9 @@ def run(args: argparse.Namespace) -> int:
 
 def _seg_labeling(path: Path, mesh: Any) -> tuple[str, np.ndarray]:
     """``("k = <regions> (<file name>)", labels)`` of a ``.seg`` file, checked against the mesh."""
-    from ..formats.seg import read_seg
+    from ..formats.seg import read_seg_of
 
-    labels = read_seg(path)
-    if len(labels) != mesh.n_source_faces:
-        raise MultinmfError(f"{path}: {len(labels)} labels for {mesh.n_source_faces} faces of {mesh.name}")
+    labels = read_seg_of(path, mesh)
     return f"k = {len(np.unique(labels))} ({path.name})", labels
 
 

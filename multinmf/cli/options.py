@@ -118,6 +118,22 @@ def add_up_option(parser: argparse.ArgumentParser) -> None:
         up.add_argument(f"-{axis}", dest="up", action="store_const", const=axis, help=f"same as --up {axis}")
 
 
+def check_picture_path(path: Path) -> None:
+    """Refuse, before any work, a picture whose name does not end in ``.png``."""
+    from ..fileio import check_suffix
+    from ..render import PNG_SUFFIXES
+
+    check_suffix(path, PNG_SUFFIXES, "a picture (.png)")
+
+
+def check_page_path(path: Path) -> None:
+    """Refuse, before any work, a page whose name does not end in ``.html`` or ``.htm``."""
+    from ..fileio import check_suffix
+    from ..viewer import HTML_SUFFIXES
+
+    check_suffix(path, HTML_SUFFIXES, "a page (.html)")
+
+
 def add_scheduler_arguments(parser: argparse.ArgumentParser, help_text: str) -> None:
     """``--scheduler``, ``--connect-timeout`` and the TLS options (``batch`` and ``segment``)."""
     parser.add_argument("--scheduler", metavar="ADDRESS", help=help_text)

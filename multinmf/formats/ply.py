@@ -12,10 +12,10 @@ import numpy as np
 
 from ..errors import MeshError
 from ..fileio import atomic_open
-from ..mesh import Mesh, non_integer
+from ..mesh import non_integer
 from ._extent import CHUNK_BYTES, check_trailing, data_end
 from ._polygons import MAX_HEADER_BYTES, group_polygons, tokens_as_numbers, uniform_faces
-from ._writing import MARKER, begins_with, fits_float32, labelled_faces
+from ._writing import MARKER, fits_float32
 
 #: struct's byte order character per numpy byte order (``|`` for one-byte types).
 _STRUCT_ORDER = {"<": "<", ">": ">", "=": "=", "|": "<"}
@@ -338,29 +338,8 @@ def _integer_indices(indices: np.ndarray, name: str, counts: np.ndarray | None =
     return indices if bad is None else indices.astype(np.int64)
 
 
-def write_labelled_ply(path: str | os.PathLike, mesh: Mesh, labels: np.ndarray) -> None:
-    """Binary PLY of the (triangulated) mesh, coloured by label.
-
-    Each face carries ``red green blue`` (uchar) and ``label`` (int) properties; triangles from
-    one source polygon share its label. MeshLab shows the face colours directly.
-
-    Parameters
-    ----------
-    mesh : Mesh
-    labels : (n_source_faces,) int array
-        Label per source face.
-    """
-    triangle_labels, colors = labelled_faces(mesh, labels, path)
-    write_ply(path, mesh.vertices, mesh.faces, colors, triangle_labels)
-
-
 #: How every PLY written by :func:`write_ply` begins.
 SIGNATURE = f"ply\nformat binary_little_endian 1.0\ncomment {MARKER}\n".encode("ascii")
-
-
-def written_by_multinmf(path: str | os.PathLike) -> bool:
-    """True for a regular file that begins as :func:`write_ply` writes."""
-    return begins_with(path, SIGNATURE)
 
 
 def write_ply(path: str | os.PathLike, vertices: np.ndarray, faces: np.ndarray, colors: np.ndarray | None = None,

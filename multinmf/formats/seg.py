@@ -9,6 +9,7 @@ import numpy as np
 
 from ..errors import MultinmfError
 from ..fileio import atomic_open
+from ..mesh import Mesh
 
 
 def write_seg(path: str | os.PathLike, labels: np.ndarray) -> None:
@@ -35,3 +36,17 @@ def read_seg(path: str | os.PathLike) -> np.ndarray:
         raise MultinmfError(f"{path}: label {int(np.argmax(bad))} is not an integer "
                             f"({text.split()[int(np.argmax(bad))]!r})")
     return values.astype(np.int64)
+
+
+def read_seg_of(path: str | os.PathLike, mesh: Mesh) -> np.ndarray:
+    """Read a ``.seg`` file of ``mesh``: (mesh.n_source_faces,) int64 labels, one per file face.
+
+    Raises
+    ------
+    MultinmfError
+        The file cannot be read, or holds another number of labels than ``mesh`` has faces.
+    """
+    labels = read_seg(path)
+    if len(labels) != mesh.n_source_faces:
+        raise MultinmfError(f"{path}: {len(labels)} labels for the {mesh.n_source_faces} faces of {mesh.name}")
+    return labels
