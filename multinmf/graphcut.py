@@ -159,6 +159,41 @@ def alpha_expansion_by_parts(
     return labels
 
 
+def coarsen_potts(unary: np.ndarray, edges: np.ndarray, weights: np.ndarray, groups: np.ndarray,
+                  n_groups: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The Potts problem on groups of nodes that each take one label.
+
+    A labelling of the groups has the energy (see :func:`potts_energy`) of the node labelling that
+    gives every node its group's label: unary costs add up within a group, and the weights of the
+    edges between two groups add up into one edge (edges inside a group never pay).
+
+    Parameters
+    ----------
+    unary : (n, L) float array
+    edges : (e, 2) int array
+    weights : (e,) float array
+    groups : (n,) int array
+        Group of every node, in ``[0, n_groups)``.
+    n_groups : int
+
+    Returns
+    -------
+    unary : (n_groups, L) float64 array
+    edges : (e', 2) int64 array
+        Group pairs ``a < b``, each once.
+    weights : (e',) float64 array
+    """
+    n = len(groups)
+    members = sp.csr_matrix((np.ones(n), (groups, np.arange(n))), shape=(n_groups, n))
+    coarse_unary = members @ np.asarray(unary, dtype=np.float64)
+    a, b = groups[edges[:, 0]], groups[edges[:, 1]]
+    between = a != b
+    key = np.minimum(a, b)[between].astype(np.int64) * n_groups + np.maximum(a, b)[between]
+    keys, which = np.unique(key, return_inverse=True)
+    coarse_weights = np.bincount(which.ravel(), np.asarray(weights, dtype=np.float64)[between], len(keys))
+    return coarse_unary, np.stack([keys // n_groups, keys % n_groups], axis=1), coarse_weights
+
+
 @dataclass(frozen=True, eq=False)
 class PartProblem:
     """One connected part of a graph cut with fixed nodes, self-contained (solvable anywhere).

@@ -140,6 +140,8 @@ class Params:
                            "projected labels)")
     patch_nmf: bool = _switch(False, "multires: re-estimate the band's memberships by patch-local NMF before "
                               "the graph cut")
+    multilevel: bool = _switch(True, "multires: cut coarse groups of faces first and refine only near their "
+                               "boundaries (dense meshes)")
     smoothing: float = _number(1.0, "graph-cut boundary smoothness λ (0 keeps the memberships' argmax)")
     band_width: float = _number(1.5, "half-width of the refinement band around boundaries, in proxy edge "
                                 "lengths")

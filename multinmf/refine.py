@@ -5,6 +5,10 @@ close to a label boundary are reconsidered (the band). An α-expansion graph cut
 trades the memberships against short boundaries along concave creases (the outer ring of the
 band is fixed).
 
+On a mesh much denser than the proxy the band holds a third of the faces, so the cut runs
+coarse to fine (``multilevel``): first over groups of faces (grid cells, split at creases), then
+only within a few cells of the coarse boundaries, down to the faces (:func:`smooth_boundaries`).
+
 Optionally (``patch_nmf``), the memberships in the band are first re-estimated patch by patch:
 the boundary's neighbourhood is cut into patches; each gets its own affinity and a sparse NMF of
 rank = the labels present in it, started from the projected memberships so that its factors keep
@@ -16,16 +20,17 @@ scale, not the mesh's density.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Callable, Iterable
+from typing import Callable, Iterable, Sequence
 
 import numpy as np
+import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components, dijkstra
 from scipy.spatial import cKDTree
 
 from .affinity import prepare_affinity
 from .decimate import decimate
 from .graph import DualGraph, edge_bend
-from .graphcut import alpha_expansion_by_parts
+from .graphcut import alpha_expansion_by_parts, coarsen_potts
 from .mesh import Mesh
 from .nmf import MEMBERSHIP_EPS, normalize_memberships, sparse_nmf
 from .progress import bar
@@ -40,6 +45,19 @@ PATCH_CONTEXT = 3.0
 #: Angular term of the graph cut's smoothness cost: ``1 - cos θ`` whatever ``angular`` the local
 #: distance uses, as when the refinement's defaults were measured (changing it changes labels).
 CUT_ANGULAR = "cosine"
+#: Multilevel cut: the first level's cells are this fraction of the proxy edge wide, ...
+COARSE_CELL = 0.25
+#: ... each next level's this many times smaller, ...
+LEVEL_RATIO = 4.0
+#: ... as long as they are at least this many full-resolution edges wide.
+MIN_CELL_EDGES = 3.0
+#: A level reconsiders the faces within this many cells of the previous level's boundaries.
+LEVEL_BAND_CELLS = 2.0
+#: Groups do not join faces across an edge whose crease factor (see :func:`boundary_weights`) is
+#: below this: a boundary on a crease then costs the same at every level (with groups that span
+#: creases, the coarse cut missed the cheap crease paths and landed elsewhere: 5 % of the 10.65M
+#: mesh's faces changed; with this split its labels and the 1.1M bunny's equal the single level's).
+CREASE_SPLIT = 0.75
 
 
 @dataclass(frozen=True, eq=False)
@@ -96,14 +114,19 @@ def boundary_band(mesh: Mesh, graph: DualGraph, labels: np.ndarray, width: float
     (m,) bool array
     """
     i, j = graph.pairs.T
-    cut = labels[i] != labels[j]
-    seeds = np.unique(np.r_[i[cut], j[cut]])
-    band = np.zeros(mesh.n_faces, dtype=bool)
-    if len(seeds) == 0:
-        return band
     c = mesh.face_centroids
     steps = np.maximum(np.linalg.norm(c[i] - c[j], axis=1), 1e-12 * width)
-    distance = dijkstra(graph.adjacency(steps), directed=False, indices=seeds, min_only=True, limit=width)
+    return _near_cuts(graph.adjacency(steps), graph.pairs, labels, width)
+
+
+def _near_cuts(steps: sp.csr_matrix, pairs: np.ndarray, labels: np.ndarray, width: float) -> np.ndarray:
+    """Nodes within ``width`` along ``steps`` (a weighted adjacency) of a pair with two labels."""
+    i, j = pairs.T
+    cut = labels[i] != labels[j]
+    seeds = np.unique(np.r_[i[cut], j[cut]])
+    if len(seeds) == 0:
+        return np.zeros(len(labels), dtype=bool)
+    distance = dijkstra(steps, directed=False, indices=seeds, min_only=True, limit=width)
     return np.isfinite(distance)
 
 
@@ -145,30 +168,44 @@ def patch_problems(mesh: Mesh, labels: np.ndarray, memberships: np.ndarray, patc
 
 
 def boundary_weights(mesh: Mesh, graph: DualGraph, pairs: np.ndarray, edge_vertices: np.ndarray,
-                     scale: float, eta: float) -> np.ndarray:
-    """Cost of cutting each pair: edge length / ``scale`` times ``exp(-bend / its mean)``.
+                     scale: float, eta: float) -> tuple[np.ndarray, np.ndarray]:
+    """Cost of cutting each pair, in two factors: edge length / ``scale``, and ``exp(-bend / its mean)``.
 
     The bend is :func:`multinmf.graph.edge_bend` with :data:`CUT_ANGULAR`, concave edges weighing
     1 and convex ones ``eta`` as in the local distance, so cuts are cheap along concave creases.
+
+    Returns
+    -------
+    length : (e,) float64 array
+    crease : (e,) float64 array
+        In (0, 1]; small on creases.
     """
     V = mesh.vertices
     length = np.linalg.norm(V[edge_vertices[:, 0]] - V[edge_vertices[:, 1]], axis=1)
     bend = edge_bend(mesh, pairs, eta, CUT_ANGULAR)
     mean_bend = bend.mean() if len(bend) else 0.0
     crease = np.exp(-bend / mean_bend) if mean_bend > 0 else np.ones_like(bend)
-    return length / scale * crease
+    return length / scale, crease
 
 
 def smooth_boundaries(mesh: Mesh, graph: DualGraph, labels: np.ndarray, memberships: np.ndarray,
                       band: np.ndarray, scale: float, smoothing: float, eta: float,
-                      map_patches: Callable = map) -> np.ndarray:
-    """α-expansion over the band with the band's outer ring fixed.
+                      map_patches: Callable = map, cells: Sequence[float] = ()) -> np.ndarray:
+    """α-expansion over the band with the band's outer ring fixed, coarse to fine.
 
     Data cost of face f taking label l: ``-log(max(memberships[l, f], eps)) * area_f / scale^2``;
-    smoothness: ``smoothing`` times :func:`boundary_weights` for neighbours with different labels.
+    smoothness: ``smoothing`` times the product of :func:`boundary_weights` for neighbours with
+    different labels.
     Both are per unit of surface at the proxy's scale, so the balance does not depend on the
     full mesh's density. The band's connected parts are independent cuts, solved through
     ``map_patches`` (see :func:`refine_boundaries`).
+
+    With ``cells`` (decreasing lengths, see :func:`level_cells`), the same energy is first
+    minimised over groups of faces (the connected pieces of the free faces in each grid cell of
+    that size, not joined across creases, :data:`CREASE_SPLIT`; every group takes one label),
+    and each next level, and then the faces, only
+    reconsider what lies within :data:`LEVEL_BAND_CELLS` cells of the previous level's
+    boundaries. The face-level band is then a few fine cells wide instead of the whole band.
 
     Returns
     -------
@@ -180,19 +217,78 @@ def smooth_boundaries(mesh: Mesh, graph: DualGraph, labels: np.ndarray, membersh
     nodes = np.flatnonzero(band | _ring(band, graph.pairs[touches], mesh.n_faces))
     local = np.full(mesh.n_faces, -1, dtype=np.int64)
     local[nodes] = np.arange(len(nodes))
-    pairs, edge_vertices = graph.pairs[touches], graph.edge_vertices[touches]
-    weights = smoothing * boundary_weights(mesh, graph, pairs, edge_vertices, scale, eta)
+    pairs, edge_vertices = local[graph.pairs[touches]], graph.edge_vertices[touches]
+    length, crease = boundary_weights(mesh, graph, graph.pairs[touches], edge_vertices, scale, eta)
+    weights = smoothing * length * crease
     area = mesh.face_areas[nodes] / scale**2
     unary = -np.log(np.maximum(memberships[:, nodes].T.astype(np.float64), MEMBERSHIP_EPS)) * area[:, None]
-    start = labels[nodes].copy()
-    inside = band[nodes]
-    start[inside] = np.argmax(memberships[:, nodes[inside]], axis=0)
+    current = labels[nodes].copy()
+    free = band[nodes]
+    current[free] = np.argmax(memberships[:, nodes[free]], axis=0)
+    if len(cells):
+        current, free = _coarse_levels(mesh.face_centroids[nodes], pairs, weights, crease >= CREASE_SPLIT, unary,
+                                       current, free, cells, map_patches)
     # the band falls apart into one piece per boundary (usually between two labels): each is
     # solved on its own with the labels present in it
-    result = alpha_expansion_by_parts(unary, local[pairs], weights, start, ~inside, map_parts=map_patches)
+    result = alpha_expansion_by_parts(unary, pairs, weights, current, ~free, map_parts=map_patches)
     out = labels.copy()
     out[nodes] = result
     return out
+
+
+def _coarse_levels(centroids, pairs, weights, joinable, unary, labels, free, cells, map_patches):
+    """Labels after the cuts of the grouped levels, and the nodes the next level leaves free."""
+    n = len(centroids)
+    steps = np.linalg.norm(centroids[pairs[:, 0]] - centroids[pairs[:, 1]], axis=1)
+    step_graph = sp.csr_matrix((np.maximum(steps, 1e-12 * cells[-1]), (pairs[:, 0], pairs[:, 1])), shape=(n, n))
+    for cell in cells:
+        n_groups, group = _cell_groups(centroids, pairs[joinable], free, labels, cell)
+        labels = _group_cut(unary, pairs, weights, labels, free, group, n_groups, map_patches)
+        free = free & _near_cuts(step_graph, pairs, labels, LEVEL_BAND_CELLS * cell)
+    return labels, free
+
+
+def level_cells(scale: float, edge: float) -> list[float]:
+    """Cell sizes of the coarse levels: from ``COARSE_CELL * scale`` down by :data:`LEVEL_RATIO`
+    while at least :data:`MIN_CELL_EDGES` full-resolution edges (``edge``) wide."""
+    cells = []
+    cell = COARSE_CELL * scale
+    while cell >= MIN_CELL_EDGES * edge:
+        cells.append(cell)
+        cell /= LEVEL_RATIO
+    return cells
+
+
+def _cell_groups(centroids: np.ndarray, pairs: np.ndarray, free: np.ndarray, labels: np.ndarray,
+                 cell: float) -> tuple[int, np.ndarray]:
+    """Connected pieces of the nodes in each grid cell; fixed nodes group only with fixed nodes of
+    their label (a group takes one label)."""
+    corner = np.floor(centroids / cell).astype(np.int64)
+    corner -= corner.min(axis=0)
+    span = corner.max(axis=0) + 1
+    key = (corner[:, 0] * span[1] + corner[:, 1]) * span[2] + corner[:, 2]
+    i, j = pairs.T
+    joined = (key[i] == key[j]) & (free[i] == free[j]) & (free[i] | (labels[i] == labels[j]))
+    n = len(centroids)
+    graph = sp.csr_matrix((np.ones(int(joined.sum()), dtype=np.int8), (i[joined], j[joined])), shape=(n, n))
+    return connected_components(graph, directed=False)
+
+
+def _group_cut(unary, pairs, weights, labels, free, group, n_groups, map_patches) -> np.ndarray:
+    """Labels from the cut of the grouped problem (free groups start from their majority label)."""
+    coarse_unary, coarse_pairs, coarse_weights = coarsen_potts(unary, pairs, weights, group, n_groups)
+    votes = sp.csr_matrix((np.ones(len(group)), (group, labels)), shape=(n_groups, unary.shape[1]))
+    start = np.asarray(votes.argmax(axis=1)).ravel()
+    fixed = np.zeros(n_groups, dtype=bool)
+    fixed[group[~free]] = True
+    result = alpha_expansion_by_parts(coarse_unary, coarse_pairs, coarse_weights, start, fixed,
+                                      map_parts=map_patches)
+    return result[group]
+
+
+def _equilateral_edge(mesh: Mesh) -> float:
+    """Edge length of an equilateral triangle of the mesh's mean face area."""
+    return float(np.sqrt(mesh.face_areas.mean() * 4 / np.sqrt(3)))
 
 
 def _ring(band: np.ndarray, pairs: np.ndarray, m: int) -> np.ndarray:
@@ -256,8 +352,9 @@ def refine_boundaries(mesh: Mesh, graph: DualGraph, labels: np.ndarray, membersh
         memberships = _patch_nmf(mesh, graph, labels, memberships, band, scale, params, patch_map)
     if params.smoothing > 0:
         cut_map = _with_progress(map_patches, "graph cut", params.progress)
+        cells = level_cells(scale, _equilateral_edge(mesh)) if params.multilevel else []
         labels = smooth_boundaries(mesh, graph, labels, memberships, band, scale, params.smoothing, params.eta,
-                                   cut_map)
+                                   cut_map, cells)
     else:
         labels = labels.copy()
         labels[band] = np.argmax(memberships[:, band], axis=0)

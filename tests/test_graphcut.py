@@ -7,7 +7,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from multinmf.graphcut import alpha_expansion, potts_energy
+from multinmf.graphcut import alpha_expansion, coarsen_potts, potts_energy
 
 
 def brute_force_minimum(unary, edges, weights, labels=None, fixed=None):
@@ -250,3 +250,17 @@ def test_min_cut_source_side_is_the_same_from_either_terminal(seed):
     expected = np.zeros(n + 2, bool)
     expected[breadth_first_order(residual, source, directed=True, return_predecessors=False)] = True
     np.testing.assert_array_equal(_source_side(capacity, source, sink), expected)
+
+
+@settings(max_examples=100, deadline=None)
+@given(problems(), st.integers(1, 6), st.integers(0, 2**32 - 1))
+def test_coarsened_energy_is_the_energy_of_the_broadcast_labels(problem, n_groups, seed):
+    unary, edges, weights, labels, _ = problem
+    rng = np.random.default_rng(seed)
+    groups = rng.integers(0, n_groups, len(unary))
+    coarse_unary, coarse_edges, coarse_weights = coarsen_potts(unary, edges, weights, groups, n_groups)
+    assert (coarse_edges[:, 0] < coarse_edges[:, 1]).all()
+    assert len(np.unique(coarse_edges, axis=0)) == len(coarse_edges)
+    group_labels = rng.integers(0, unary.shape[1], n_groups)
+    assert np.isclose(potts_energy(group_labels, coarse_unary, coarse_edges, coarse_weights),
+                      potts_energy(group_labels[groups], unary, edges, weights), rtol=1e-9, atol=1e-9)

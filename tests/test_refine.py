@@ -1,4 +1,5 @@
-"""Band and patch construction of the boundary refinement, and projection from a proxy."""
+"""Band and patch construction of the boundary refinement, projection from a proxy, and the
+multilevel cut."""
 
 from __future__ import annotations
 
@@ -11,7 +12,9 @@ from multinmf.formats import as_mesh
 from multinmf.graph import dual_graph
 from multinmf.metrics import compare
 from multinmf.multires import build_proxy
-from multinmf.refine import band_patches, boundary_band
+from multinmf.api import SegmentationSolver
+from multinmf.metrics import rand_index_error
+from multinmf.refine import COARSE_CELL, LEVEL_RATIO, MIN_CELL_EDGES, band_patches, boundary_band, level_cells
 
 
 @pytest.fixture(scope="module")
@@ -59,3 +62,24 @@ def test_band_grows_with_width_and_is_empty_without_boundaries(hand):
     narrow, wide = (boundary_band(mesh, graph, shape.labels, w).sum() for w in (0.05, 0.2))
     assert narrow < wide
     assert not boundary_band(mesh, graph, np.zeros(mesh.n_faces, dtype=int), 0.2).any()
+
+
+def test_coarse_levels_shrink_by_the_ratio_and_stop_at_a_few_faces():
+    assert level_cells(1.0, 1.0) == []  # a proxy as fine as the mesh: no coarse level
+    cells = level_cells(1.0, 0.001)
+    assert cells[0] == COARSE_CELL
+    assert np.allclose(np.divide(cells[:-1], cells[1:]), LEVEL_RATIO)
+    assert cells[-1] >= MIN_CELL_EDGES * 0.001 > cells[-1] / LEVEL_RATIO
+
+
+@pytest.mark.parametrize("name", ["hand", "starfish"])
+def test_multilevel_cut_keeps_the_single_level_labels(name):
+    # a proxy of 300 faces for 40k makes the mesh dense enough for one coarse level
+    shape = datasets.make(name, 40000)
+    solver = SegmentationSolver(shape.vertices, shape.faces, proxy_faces=300)
+    assert len(level_cells(solver.proxy.edge_length, np.sqrt(solver.mesh.face_areas.mean() * 4 / np.sqrt(3)))) == 1
+    for k in (4, 6):
+        single = solver.segment(k, multilevel=False).labels
+        multi = solver.segment(k, multilevel=True).labels
+        assert rand_index_error(single, multi) <= 0.03
+        assert rand_index_error(multi, shape.labels) <= rand_index_error(single, shape.labels) + 0.005
