@@ -7,6 +7,8 @@ export MULTINMF_DATA
 OUT ?= out
 MESH ?=
 K ?= 5
+# e.g. make bench BENCH_ARGS="--rows psb,psb42full --models 1,2 --repeats 1 --output /tmp/bench.md"
+BENCH_ARGS ?=
 
 .PHONY: install test demo segment gallery timing bench evaluate experiments clean
 
@@ -42,7 +44,7 @@ timing: install
 	$(BIN)/python experiments/timing_table.py
 
 bench: install
-	$(BIN)/python experiments/bench_scaling.py
+	$(BIN)/python experiments/bench_scaling.py $(BENCH_ARGS)
 
 evaluate: install
 	$(BIN)/multinmf evaluate --psb $(MULTINMF_DATA)/psb --method nmf --out experiments/results/evaluate_nmf

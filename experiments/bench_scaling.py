@@ -1,40 +1,59 @@
-"""Scaling benchmark of the multiresolution pipeline: the real CLI on 100k to 2M faces.
+"""Speed benchmark: whole ``multinmf segment`` runs of this checkout against a baseline commit.
 
-Test meshes are made from ``horse.ply`` of the shared data (``$MULTINMF_DATA``, default
-``<repo>/../shared/data``; the benchmark is skipped with a message when it is absent): the horse
-is subdivided (``trimesh.remesh.subdivide``) until it has at least the wanted face count, then
-decimated to exactly that count with fast-simplification. Each mesh is built once and kept as a
-binary PLY in ``$MULTINMF_CACHE`` (default ``~/.cache/multinmf``), outside the repository.
+Rows (``--rows``, default ``psb,psb42full,bunny1m,bunny4m,big10m``; ``--with-42m`` adds ``big42m``):
 
-Coordinates are stored as doubles: quadric decimation of a subdivided (piecewise planar) mesh
-puts many vertices within ~1e-13 of each other, on the intersections of the original planes,
-and float32 rounding would merge them into thousands of degenerate faces and single-face
-components, which is not the mesh under test.
+- ``psb``: every shared PSB model (``$MULTINMF_DATA/psb``; ``--models`` for a subset) at k = its
+  most common human segment count; the row's time is the median over models of the per-model
+  medians;
+- ``psb42full``: PSB model 42 decimated to 5,000 faces (:func:`multinmf.decimate.decimate`, made
+  in the work folder), ``--resolution full -k 6``;
+- ``bunny1m``, ``bunny4m``: ``stanford-bunny.obj`` subdivided 2 and 3 times
+  (``trimesh.remesh.subdivide``: 1.1M and 4.4M faces), ``-k 8``;
+- ``big10m``, ``big42m``: the bunny and the horse side by side, each subdivided 3 (10.65M faces)
+  or 4 times (42.6M), made by ``$MULTINMF_DATA/../tools/make_big.py``, ``-k 8``; the baseline
+  runs the 10.65M mesh with ``--max-memory 16GiB`` (its default budget refuses it), the new code
+  with the default options; ``big42m`` runs the new code only.
 
-Every run is ``multinmf segment MESH -k 6 -o out.ply --seg out.seg --json out.json --quiet`` in
-a child process. The parent measures the wall time (process start to exit) and reads the
-child's own peak RSS from ``os.wait4`` (the kernel's rusage of that one child, so every run's
-peak is its own); per-stage times come from the JSON summary. Each size is run ``--repeats``
-times (default 3) and medians are reported, with the least-squares slope of log(wall time)
-against log(faces) from 250k to 2M faces. The results go to
-``experiments/results/scaling.md`` with pass/fail against the targets.
+Built meshes are kept in ``$MULTINMF_CACHE/bench`` (default ``~/.cache/multinmf/bench``).
+
+The baseline (``--baseline REF``; default the commit recorded by the previous results file,
+else ``HEAD``) is exported with ``git archive REF | tar -x`` into a temporary folder (the
+checkout's git state is not touched) and run as ``PYTHONPATH=FOLDER python -m multinmf segment``;
+the new code runs the same way with ``PYTHONPATH=<repo>``, both from a scratch folder. Every case
+runs ``--repeats`` times per version, old and new alternating (old first on odd repeats, new
+first on even ones), so that both see the same machine load. Per run: wall seconds (process start
+to exit), peak memory and the per-stage seconds of the JSON summary; per case: the Rand index of
+the two ``.seg`` files (agreement, 1 = same partition) and whether they are identical.
+
+Peak memory is the largest sum of the resident sets of the run's whole process tree, sampled every
+50 ms (:func:`common.run_measured`), or the kernel's peak of its largest process if higher. A
+cgroup's ``memory.peak`` would be exact, but this machine's cgroup v2 hierarchy has no memory
+controller (``/sys/fs/cgroup/unified/cgroup.controllers`` lists ``hugetlb`` only; memory is on the
+v1 hierarchy, owned by the session's runner), so the bench samples.
+
+The report goes to ``experiments/results/scaling.md`` (written atomically at the end); finished
+cases are kept in a checkpoint in the cache, so that ``--resume`` continues an interrupted run.
 
 Usage::
 
-    python experiments/bench_scaling.py [--sizes 100000,250000,...] [--repeats 3] [--output FILE]
+    python experiments/bench_scaling.py [--rows psb,psb42full,...] [--with-42m] [--models 1,2]
+        [--repeats 3] [--psb-repeats N] [--baseline REF | --no-baseline] [--timeout S] [--resume] [--output FILE]
 """
 
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import os
 import platform
+import re
+import signal
 import statistics
 import subprocess
 import sys
 import tempfile
-import time
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -42,19 +61,71 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import common  # noqa: E402
 
-SIZES = (100_000, 250_000, 500_000, 1_000_000, 2_000_000)
-SLOPE_FROM = 250_000
-K = 6
-#: Targets of the issue: 1M faces end to end, its peak memory, and the scaling slope.
-TARGET_FACES = 1_000_000
-TARGET_SECONDS = 15.0
-TARGET_RSS_BYTES = 2 * 1024**3
-TARGET_SLOPE = 1.15
-#: Bump when the recipe of the test meshes changes, so that stale cached files are not reused.
+#: Bump when the recipe of the horse test meshes (:func:`build_mesh`) changes.
 RECIPE = "v1"
-#: Stages of the JSON summary, in pipeline order.
-STAGES = ("load", "graph", "proxy", "proxy_graph", "proxy_distances", "proxy_affinity", "nmf",
-          "projection", "refine", "labels", "write")
+GIB = 1024**3
+MIB = 1024**2
+DEFAULT_ROWS = ("psb", "psb42full", "bunny1m", "bunny4m", "big10m")
+#: Rows whose new-code wall times give the log-log slope of time against faces.
+SLOPE_ROWS = ("bunny1m", "bunny4m", "big10m")
+
+
+@dataclass(frozen=True)
+class Row:
+    """One row of the benchmark: a mesh recipe, its k and its options."""
+
+    name: str
+    title: str
+    k: int | None  #: None: each PSB model's most common human count
+    options: tuple[str, ...] = ()
+    baseline_options: tuple[str, ...] = ()
+    with_baseline: bool = True
+
+
+ROWS = {row.name: row for row in (
+    Row("psb", "shared PSB models", None),
+    Row("psb42full", "PSB 42 decimated to 5,000 faces", 6, ("--resolution", "full"), ("--resolution", "full")),
+    Row("bunny1m", "stanford-bunny.obj subdivided twice", 8),
+    Row("bunny4m", "stanford-bunny.obj subdivided 3 times", 8),
+    Row("big10m", "make_big.py 3 (bunny + horse, subdivided 3 times)", 8, (), ("--max-memory", "16GiB")),
+    Row("big42m", "make_big.py 4 (bunny + horse, subdivided 4 times)", 8, with_baseline=False),
+)}
+
+
+@dataclass(frozen=True)
+class Case:
+    """One mesh of a row, run at one k."""
+
+    row: Row
+    id: str
+    mesh: Path
+    k: int
+    category: str = ""
+
+
+@dataclass(frozen=True)
+class Version:
+    """A version of the package: the folder put on ``PYTHONPATH``."""
+
+    name: str  #: "new" or "baseline"
+    source: Path
+
+    def env(self) -> dict[str, str]:
+        return {**os.environ, "PYTHONPATH": str(self.source)}
+
+    def check(self, scratch: Path) -> None:
+        """Exit unless ``python -m multinmf`` from ``scratch`` imports the package of ``source``."""
+        out = subprocess.run([sys.executable, "-c", "import multinmf; print(multinmf.__file__)"],
+                             env=self.env(), cwd=scratch, capture_output=True, text=True)
+        found = out.stdout.strip()
+        if out.returncode != 0 or not Path(found).resolve().is_relative_to(self.source.resolve()):
+            sys.exit(f"bench_scaling: the {self.name} code imports {found or out.stderr.strip()}, "
+                     f"not the package of {self.source}")
+
+
+# ---------------------------------------------------------------------------------------------
+# Test meshes
+# ---------------------------------------------------------------------------------------------
 
 
 def write_binary_ply(path: Path, vertices: np.ndarray, faces: np.ndarray) -> None:
@@ -80,7 +151,9 @@ def mesh_file(source: Path, n_faces: int, cache: Path) -> Path:
 
 
 def build_mesh(source: Path, n_faces: int, cache: Path) -> Path:
-    """The test mesh of ``n_faces`` faces (built on first use, then read from the cache)."""
+    """``source`` subdivided, then decimated to exactly ``n_faces`` faces (``large_meshes.py``'s
+    horse; double coordinates, since float32 would merge the near-coincident vertices quadric
+    decimation leaves on the planes of a subdivided mesh). Built on first use, then cached."""
     import fast_simplification
     import trimesh
 
@@ -100,25 +173,176 @@ def build_mesh(source: Path, n_faces: int, cache: Path) -> Path:
     return path
 
 
-def run_once(mesh_path: Path, workdir: Path) -> dict:
-    """One end-to-end CLI run: wall seconds, the child's peak RSS and the JSON summary."""
-    out = {name: workdir / f"out.{name}" for name in ("ply", "seg", "json")}
+def decimated_model(psb: Path, model_id: str, n_faces: int, folder: Path) -> Path:
+    """PSB model ``model_id`` decimated to about ``n_faces`` faces, as a PLY in ``folder``."""
+    from multinmf.decimate import decimate
+    from multinmf.formats import load_mesh, write_mesh
+
+    mesh = load_mesh(psb / "off" / f"{model_id}.off")
+    path = folder / f"psb{model_id}_{n_faces}.ply"
+    write_mesh(path, *decimate(mesh.vertices, mesh.faces, n_faces))
+    return path
+
+
+def subdivided(source: Path, times: int, cache: Path) -> Path:
+    """``source`` subdivided ``times`` times (4 faces per face each time, as ``make_big.py``
+    loads and subdivides it), a float32 binary PLY in ``cache``, built on first use."""
+    import trimesh
+
+    from multinmf.formats import write_mesh
+
+    path = cache / f"{source.stem}_subdivided{times}.ply"
+    if not path.exists():
+        stopwatch = common.Stopwatch()
+        mesh = trimesh.load(source, process=False, force="mesh")
+        V, F = mesh.vertices, mesh.faces
+        for _ in range(times):
+            V, F = trimesh.remesh.subdivide(V, F)
+        write_mesh(path, V, F)
+        common.log(f"built {path} ({len(F):,} faces) in {stopwatch():.0f} s")
+    return path
+
+
+def make_big(times: int, cache: Path) -> Path:
+    """The bunny and the horse each subdivided ``times`` times, by the shared ``make_big.py``."""
+    path = cache / f"make_big_{times}.ply"
+    if not path.exists():
+        tool = common.data_root().parent / "tools" / "make_big.py"
+        if not tool.is_file():
+            sys.exit(f"bench_scaling: {tool} not found (it makes the big meshes; set MULTINMF_DATA)")
+        stopwatch, tmp = common.Stopwatch(), path.with_name(f".{path.name}.{os.getpid()}.tmp")
+        try:
+            subprocess.run([sys.executable, str(tool), str(common.data_root() / "meshes"), str(times),
+                            str(tmp)], check=True, stdout=subprocess.DEVNULL)
+            os.replace(tmp, path)
+        finally:
+            tmp.unlink(missing_ok=True)
+        common.log(f"built {path} in {stopwatch():.0f} s")
+    return path
+
+
+def psb_cases(models: str | None) -> list[Case]:
+    """The PSB models (``--models`` ids or all), each at its most common human segment count."""
+    row, cases = ROWS["psb"], []
+    for model in common.load_models(common.parse_ids(models)):
+        counts = common.segment_counts([common.read_seg(path) for path in model.seg_paths])
+        cases.append(Case(row, f"psb:{model.id}", model.mesh_path.resolve(), common.mode_k(counts),
+                          model.category))
+    return cases
+
+
+def cases_of(row: Row, args: argparse.Namespace, cache: Path, work: Path) -> list[Case]:
+    if row.name == "psb":
+        return psb_cases(args.models)
+    mesh = {"psb42full": lambda: decimated_model(common.require_psb(), "42", 5000, work),
+            "bunny1m": lambda: subdivided(common.data_root() / "meshes" / "stanford-bunny.obj", 2, cache),
+            "bunny4m": lambda: subdivided(common.data_root() / "meshes" / "stanford-bunny.obj", 3, cache),
+            "big10m": lambda: make_big(3, cache),
+            "big42m": lambda: make_big(4, cache)}[row.name]()
+    return [Case(row, row.name, mesh.resolve(), row.k)]  # the runs start in a scratch folder
+
+
+# ---------------------------------------------------------------------------------------------
+# Runs
+# ---------------------------------------------------------------------------------------------
+
+
+def run_case_once(version: Version, case: Case, folder: Path, timeout: float) -> tuple[dict, Path | None]:
+    """One ``multinmf segment`` run: the measured record, and the ``.seg`` it wrote (None on failure)."""
+    folder.mkdir(parents=True, exist_ok=True)
+    out = {suffix: folder / f"out.{suffix}" for suffix in ("ply", "seg", "json")}
     for path in out.values():
         path.unlink(missing_ok=True)
-    command = common.cli_command() + ["segment", str(mesh_path), "-k", str(K), "-o", str(out["ply"]),
-                                      "--seg", str(out["seg"]), "--json", str(out["json"]), "--quiet"]
-    start = time.perf_counter()
-    child = subprocess.Popen(command, stdin=subprocess.DEVNULL, stderr=subprocess.PIPE)
-    _, status, usage = os.wait4(child.pid, 0)
-    wall = time.perf_counter() - start
-    child.returncode = os.waitstatus_to_exitcode(status)
-    stderr = child.stderr.read().decode(errors="replace")
-    child.stderr.close()
-    if child.returncode != 0:
-        raise RuntimeError(f"{' '.join(command)} failed ({child.returncode}):\n{stderr}")
+    options = case.row.baseline_options if version.name == "baseline" else case.row.options
+    command = [sys.executable, "-m", "multinmf", "segment", str(case.mesh), "-k", str(case.k),
+               "-o", str(out["ply"]), "--seg", str(out["seg"]), "--json", str(out["json"]), "--quiet",
+               *options]
+    run = common.run_measured(command, env=version.env(), cwd=folder, timeout=timeout)
+    record = {"wall": run.wall, "cpu": run.cpu, "peak": run.peak, "tree_peak": run.tree_peak,
+              "max_rss": run.max_rss}
+    if run.returncode != 0:
+        lines = run.stderr.strip().splitlines() or [f"exit {run.returncode}"]
+        return {**record, "error": f"exit {run.returncode}: {lines[-1]}"}, None
     summary = json.loads(out["json"].read_text())
-    rss = usage.ru_maxrss * (1 if sys.platform == "darwin" else 1024)  # Linux reports KiB
-    return {"wall": wall, "rss": rss, "cpu": usage.ru_utime + usage.ru_stime, "summary": summary}
+    record.update(timings=summary.get("timings", {}), faces=summary.get("n_faces"),
+                  regions=summary.get("n_regions"), band_faces=summary.get("band_faces"),
+                  seg=hashlib.sha1(out["seg"].read_bytes()).hexdigest())
+    return record, out["seg"]
+
+
+def measure_case(case: Case, versions: list[Version], repeats: int, work: Path, timeout: float) -> dict:
+    """Every repeat of ``case`` for every version (alternating), with the labels' agreement."""
+    runs: dict[str, list[dict]] = {v.name: [] for v in versions}
+    kept: dict[str, Path] = {}
+    for repeat in range(repeats):
+        for version in versions if repeat % 2 == 0 else versions[::-1]:
+            record, seg = run_case_once(version, case, work / version.name, timeout)
+            runs[version.name].append(record)
+            if seg is not None and version.name not in kept:
+                kept[version.name] = seg.replace(work / f"{version.name}.seg")
+            state = record.get("error") or f"{record['wall']:.2f} s, {record['peak'] / MIB:.0f} MiB"
+            common.log(f"{case.id} k={case.k} repeat {repeat + 1}/{repeats} {version.name}: {state}")
+    result = {"id": case.id, "row": case.row.name, "category": case.category, "k": case.k,
+              "mesh": str(case.mesh), "runs": runs, "rand": None, "identical": None,
+              "unrepeatable": [name for name, rs in runs.items() if len({r["seg"] for r in rs if "seg" in r}) > 1]}
+    if len(kept) == 2:
+        old, new = (common.read_seg(kept[name]) for name in ("baseline", "new"))
+        result["identical"] = bool(np.array_equal(old, new))
+        result["rand"] = common.rand_agreement(old, new) if len(old) == len(new) else None
+    for path in kept.values():
+        path.unlink()
+    return result
+
+
+@dataclass
+class Summary:
+    """Medians of one version over a case's runs, or over a row's cases (of the case medians)."""
+
+    wall: float | None = None
+    walls: list[float] = field(default_factory=list)
+    peak: float | None = None  #: median peak, bytes
+    worst_peak: float | None = None  #: largest peak of any run, bytes
+    stages: dict[str, float] = field(default_factory=dict)
+    faces: list[int] = field(default_factory=list)
+    errors: list[str] = field(default_factory=list)
+
+
+def summarise_case(runs: list[dict]) -> Summary:
+    good = [r for r in runs if "error" not in r]
+    errors = [r["error"] for r in runs if "error" in r]
+    if not good or errors:
+        return Summary(errors=errors or ["no run"])
+    names = list(dict.fromkeys(name for r in good for name in r["timings"]))
+    return Summary(statistics.median(r["wall"] for r in good), [r["wall"] for r in good],
+                   statistics.median(r["peak"] for r in good), max(r["peak"] for r in good),
+                   {n: statistics.median(r["timings"].get(n, 0.0) for r in good) for n in names},
+                   [good[0]["faces"]])
+
+
+def summarise_row(cases: list[Summary]) -> Summary:
+    """The median over cases of their medians (the worst peak is the worst of any run)."""
+    good = [c for c in cases if not c.errors]
+    errors = [e for c in cases for e in c.errors]
+    if not good:
+        return Summary(errors=errors or ["no case"])
+    names = list(dict.fromkeys(name for c in good for name in c.stages))
+    return Summary(statistics.median(c.wall for c in good), [w for c in good for w in c.walls],
+                   statistics.median(c.peak for c in good), max(c.worst_peak for c in good),
+                   {n: statistics.median(c.stages.get(n, 0.0) for c in good) for n in names},
+                   [f for c in good for f in c.faces], errors)
+
+
+# ---------------------------------------------------------------------------------------------
+# Report
+# ---------------------------------------------------------------------------------------------
+
+
+def recorded_commit(path: Path) -> str | None:
+    """The measured code's commit written by a previous run into ``path``, if any."""
+    if not path.is_file():
+        return None
+    found = re.search(r"next run's default baseline\): `([0-9a-f]{40})`", path.read_text())
+    return found.group(1) if found else None
 
 
 def slope(faces: list[int], seconds: list[float]) -> float:
@@ -126,106 +350,254 @@ def slope(faces: list[int], seconds: list[float]) -> float:
     return float(np.polyfit(np.log(faces), np.log(seconds), 1)[0])
 
 
-def report(rows: list[dict], repeats: int, load_before: tuple, load_after: tuple) -> tuple[str, dict]:
-    medians = {}
-    for row in rows:
-        runs = row["runs"]
-        stage = {name: statistics.median(r["summary"]["timings"].get(name, 0.0) for r in runs) for name in STAGES}
-        medians[row["faces"]] = {
-            "wall": statistics.median(r["wall"] for r in runs),
-            "cpu": statistics.median(r["cpu"] for r in runs),
-            "rss": statistics.median(r["rss"] for r in runs),
-            "max_rss": max(r["rss"] for r in runs),
-            "walls": [r["wall"] for r in runs],
-            "stages": stage,
-            "other": statistics.median(r["wall"] - sum(r["summary"]["timings"].values()) for r in runs),
-            "proxy_faces": runs[0]["summary"].get("proxy_faces"),
-            "band_faces": runs[0]["summary"].get("band_faces"),
-            "n_regions": runs[0]["summary"].get("n_regions"),
-        }
-    sized = [f for f in medians if f >= SLOPE_FROM]
-    fit = slope(sized, [medians[f]["wall"] for f in sized]) if len(sized) >= 2 else float("nan")
-    target = medians.get(TARGET_FACES)
-    checks = []
-    if target is not None:
-        checks.append((f"{TARGET_FACES:,} faces end to end <= {TARGET_SECONDS:g} s wall (median)",
-                       f"{target['wall']:.2f} s", target["wall"] <= TARGET_SECONDS))
-        checks.append((f"{TARGET_FACES:,} faces peak RSS <= {TARGET_RSS_BYTES / 1024**3:g} GiB (worst run)",
-                       f"{target['max_rss'] / 1024**2:.0f} MiB", target["max_rss"] <= TARGET_RSS_BYTES))
-    if np.isfinite(fit):
-        checks.append((f"log-log slope of wall time, {min(sized):,} to {max(sized):,} faces <= {TARGET_SLOPE}",
-                       f"{fit:.3f}", fit <= TARGET_SLOPE))
+def targets(rows: dict[str, dict[str, Summary]], results: list[dict]) -> list[list[str]]:
+    """``[target, new, baseline, PASS/FAIL/not run]`` of issue 17's (and 18's 42M) targets."""
+    def cell(summary: Summary | None, what: str) -> str:
+        if summary is None:
+            return "–"
+        if summary.wall is None:
+            return f"failed: {summary.errors[0]}"
+        failed = f" ({len(summary.errors)} failed)" if summary.errors else ""
+        return (f"{summary.wall:.2f} s{failed}" if what == "wall" else f"{summary.worst_peak / MIB:.0f} MiB")
 
-    lines = ["# Scaling of the multiresolution pipeline", "",
-             f"Generated by `experiments/bench_scaling.py` on {time.strftime('%Y-%m-%d %H:%M')}: "
-             f"`multinmf segment MESH -k {K} -o out.ply --seg out.seg --json out.json --quiet`, "
-             f"each size run {repeats} times in a fresh process; medians. Meshes: `horse.ply` "
-             f"subdivided, then decimated to the exact face count (binary PLY, double coordinates).",
-             "",
-             f"Machine: {platform.platform()}, Python {platform.python_version()}, "
-             f"{os.cpu_count()} CPUs; load average {load_before[0]:.2f} before, {load_after[0]:.2f} after "
-             "(other work on the machine inflates wall times; CPU time is the user+system time of the run).",
-             "", "## Targets", "", "| target | measured | result |", "| --- | --- | --- |"]
-    lines += [f"| {what} | {value} | {'PASS' if ok else 'FAIL'} |" for what, value, ok in checks]
-    lines += ["", "## End to end", "",
-              "| faces | wall median (s) | wall runs (s) | CPU (s) | peak RSS median (MiB) | proxy faces | band faces | regions |",
-              "| ---: | ---: | --- | ---: | ---: | ---: | ---: | ---: |"]
-    for faces, m in medians.items():
-        runs = ", ".join(f"{w:.2f}" for w in m["walls"])
-        lines.append(f"| {faces:,} | {m['wall']:.2f} | {runs} | {m['cpu']:.2f} | {m['rss'] / 1024**2:.0f} | "
-                     f"{m['proxy_faces']} | {m['band_faces']} | {m['n_regions']} |")
-    lines += ["", "## Stages (median seconds, from the JSON summary)", "",
-              "`other` is the wall time outside the timed stages: interpreter start, imports, JSON.", "",
-              "| stage | " + " | ".join(f"{f:,}" for f in medians) + " |",
-              "| --- | " + " | ".join("---:" for _ in medians) + " |"]
-    for name in STAGES + ("other",):
-        values = [m["stages"][name] if name != "other" else m["other"] for m in medians.values()]
-        lines.append(f"| {name} | " + " | ".join(f"{v:.2f}" for v in values) + " |")
-    lines.append("")
-    return "\n".join(lines), {"slope": fit, "checks": checks, "medians": medians}
+    def check(name: str, text: str, seconds: float, memory: float | None = None) -> list[str]:
+        new, old = rows.get(name, {}).get("new"), rows.get(name, {}).get("baseline")
+        if new is None:
+            return [text, "–", "–", "not run"]
+        ok = not new.errors and new.wall <= seconds and (memory is None or new.worst_peak <= memory)
+        measured = cell(new, "wall") + ("" if memory is None or new.wall is None else f", {cell(new, 'peak')}")
+        base = cell(old, "wall") + ("" if memory is None or old is None or old.wall is None
+                                    else f", {cell(old, 'peak')}")
+        return [text, measured, base, "PASS" if ok else "FAIL"]
+
+    table = [check("psb", "PSB models: median of the per-model medians <= 2.0 s", 2.0)]
+    full = check("psb42full", "PSB 42 at 5,000 faces, `--resolution full -k 6`: <= 5 s, labels identical", 5.0)
+    same = [r["identical"] for r in results if r["row"] == "psb42full"]
+    if full[3] != "not run":
+        full[1] += ", identical" if same and same[0] else ", labels differ" if same and same[0] is False else ", not compared"
+        full[3] = "PASS" if full[3] == "PASS" and same and same[0] else "FAIL"
+    table.append(full)
+    table.append(check("bunny1m", "1.1M faces: <= 6 s, peak <= 1 GiB", 6.0, GIB))
+    table.append(check("big10m", "10.65M faces with the default options: <= 60 s, peak <= 4 GiB", 60.0, 4 * GIB))
+    sized = [rows[n]["new"] for n in SLOPE_ROWS if n in rows and not rows[n]["new"].errors]
+    ends = [rows.get(n, {}).get("new") for n in (SLOPE_ROWS[0], SLOPE_ROWS[-1])]
+    if all(s is not None and not s.errors for s in ends):
+        fit = slope([s.faces[0] for s in sized], [s.wall for s in sized])
+        olds = [rows[n].get("baseline") for n in SLOPE_ROWS if n in rows]
+        old_fit = (slope([s.faces[0] for s in olds], [s.wall for s in olds])
+                   if all(s is not None and not s.errors for s in olds) and len(olds) >= 2 else None)
+        table.append(["log-log slope of wall time, 1.1M to 10.65M faces <= 1.05", f"{fit:.3f}",
+                      common.fmt(old_fit), "PASS" if fit <= 1.05 else "FAIL"])
+    else:
+        table.append(["log-log slope of wall time, 1.1M to 10.65M faces <= 1.05", "–", "–", "not run"])
+    if "big42m" in rows:
+        table.append(check("big42m", "42.6M faces (issue 18), default options: <= 600 s, peak <= 4 GiB",
+                           600.0, 4 * GIB))
+    return table
+
+
+def run_cells(summary: Summary | None) -> list[str]:
+    """Wall median (runs), median peak in MiB."""
+    if summary is None:
+        return ["–", "–"]
+    if summary.wall is None:
+        return [f"failed: {summary.errors[0]}", "–"]
+    runs = ", ".join(f"{w:.2f}" for w in summary.walls) if len(summary.walls) <= 5 else f"{len(summary.walls)} runs"
+    failed = f"; {len(summary.errors)} failed: {summary.errors[0]}" if summary.errors else ""
+    return [f"{summary.wall:.2f} ({runs}{failed})", f"{summary.peak / MIB:.0f}"]
+
+
+def stage_cell(summary: Summary, stage: str) -> str:
+    """Median seconds of one stage (``wall``: of the whole process)."""
+    if summary.wall is None:
+        return "–"
+    return f"{summary.wall if stage == 'wall' else summary.stages.get(stage, 0.0):.2f}"
+
+
+def faces_of(*summaries: Summary | None) -> list[int]:
+    """Face counts of the first summary that has them."""
+    return next((s.faces for s in summaries if s is not None and s.faces), [])
+
+
+def ratio(old: Summary | None, new: Summary | None) -> str:
+    if old is None or new is None or old.errors or new.errors:
+        return "–"
+    return f"{old.wall / new.wall:.2f}"
+
+
+def agreement(results: list[dict]) -> tuple[str, str]:
+    """Rand index (the lowest, if several cases) and how many label files were identical."""
+    rands = [r["rand"] for r in results if r["rand"] is not None]
+    same = [r["identical"] for r in results if r["identical"] is not None]
+    if not same:
+        return "–", "–"
+    low = f"{min(rands):.4f}" if rands else "–"
+    return (low if len(results) == 1 else f"min {low}, median {statistics.median(rands):.4f}",
+            f"{sum(same)}/{len(same)}")
+
+
+def report(results: list[dict], setup: dict) -> str:
+    by_row: dict[str, list[dict]] = {}
+    for result in results:
+        by_row.setdefault(result["row"], []).append(result)
+    cases = {r["id"]: {v: summarise_case(runs) for v, runs in r["runs"].items()} for r in results}
+    rows = {name: {v: summarise_row([cases[r["id"]][v] for r in items]) for v in ("new", "baseline")
+                   if v in items[0]["runs"]} for name, items in by_row.items()}
+    load_before, load_after = setup["load_before"], setup["load_after"]
+    lines = ["# Speed benchmark: whole `multinmf segment` runs, this checkout against a baseline", "",
+             common.provenance(setup["snapshot"]).rstrip(), "",
+             f"Commit of the measured code (the next run's default baseline): `{setup['head']}`.", "",
+             (f"Baseline: git `{setup['baseline']}` (`--baseline {setup['baseline_ref']}`), exported with "
+              "`git archive` and run as `PYTHONPATH=EXPORT python -m multinmf segment …`; the new code runs "
+              "as `PYTHONPATH=<repo> python -m multinmf segment …`." if setup["baseline"] else
+              "Baseline: none (`--no-baseline`)."), "",
+             f"Each case ran {setup['repeats']} time(s) per version (each PSB model {setup['psb_repeats']}), "
+             "old and new alternating; times are "
+             "wall seconds of the whole process (interpreter start to exit), medians. Command: "
+             "`multinmf segment MESH -k K -o out.ply --seg out.seg --json out.json --quiet [options]`. "
+             "Peak memory: the largest sum of the resident sets (VmRSS) of the run's process tree, "
+             "sampled every 50 ms (this machine's cgroup v2 has no memory controller, so no "
+             "`memory.peak`), or the kernel's peak of its largest process if higher; the targets use "
+             "the worst run.", "",
+             f"Machine: {platform.platform()}, Python {platform.python_version()}, {os.cpu_count()} CPUs; "
+             f"load average (1, 5, 15 min) {' '.join(f'{x:.2f}' for x in load_before)} before, "
+             f"{' '.join(f'{x:.2f}' for x in load_after)} after; {setup['elapsed'] / 60:.1f} min in all.", "",
+             "## Targets (issue 17)", ""]
+    lines.append(common.markdown_table(["target", "new", "baseline", "result"], targets(rows, results)))
+    lines += ["## Rows", "",
+              "`baseline/new` is the ratio of the wall medians; the Rand index compares the two "
+              "versions' `.seg` files (1 = the same partition).", ""]
+    table = []
+    for name, items in by_row.items():
+        row, new, old = ROWS[name], rows[name].get("new"), rows[name].get("baseline")
+        faces = faces_of(new, old)
+        faces_text = (f"{faces[0]:,}" if len(faces) == 1 else
+                      f"{min(faces):,}–{max(faces):,}" if faces else "–")
+        ks = sorted({r["k"] for r in items})
+        options = " ".join(row.options) + (f" (baseline: {' '.join(row.baseline_options)})"
+                                           if row.baseline_options != row.options else "")
+        title = f"{row.title} ({len(items)})" if name == "psb" else row.title
+        k_text = str(ks[0]) if len(ks) == 1 else f"{ks[0]}–{ks[-1]}"
+        table.append([name, title, faces_text, k_text, options or "–", *run_cells(new), *run_cells(old),
+                      ratio(old, new), *agreement(items)])
+    lines.append(common.markdown_table(
+        ["row", "mesh", "faces", "k", "options", "new wall s (runs)", "new peak MiB",
+         "baseline wall s (runs)", "baseline peak MiB", "baseline/new", "Rand index", "identical"], table))
+    unrepeatable = [f"{r['id']} ({', '.join(r['unrepeatable'])})" for r in results if r["unrepeatable"]]
+    lines += [f"Labels that differed between the repeats of a case: {', '.join(unrepeatable)}." if unrepeatable
+              else "Each version wrote the same labels in every repeat of a case.", ""]
+    lines += ["## Stages (median seconds from the JSON summary: new / baseline)", "",
+              "Some stages time parts of others (e.g. `choose_k`), so they need not add up to the "
+              "whole process's `wall`.", ""]
+    names = list(dict.fromkeys(n for versions in rows.values() for s in versions.values() for n in s.stages))
+    stage_rows = []
+    for stage in names + ["wall"]:
+        stage_rows.append([stage, *(" / ".join(stage_cell(s, stage) for s in versions.values())
+                                    for versions in rows.values())])
+    lines.append(common.markdown_table(["stage", *rows], stage_rows))
+    psb = by_row.get("psb", [])
+    if psb:
+        lines += ["## PSB models", ""]
+        model_rows = []
+        for r in psb:
+            new, old = cases[r["id"]].get("new"), cases[r["id"]].get("baseline")
+            faces = faces_of(new, old)
+            model_rows.append([r["id"].split(":")[1], r["category"], faces[0] if faces else None, r["k"],
+                               *run_cells(new), *run_cells(old), ratio(old, new),
+                               common.fmt(r["rand"], 4),
+                               "–" if r["identical"] is None else "yes" if r["identical"] else "no"])
+        lines.append(common.markdown_table(["model", "category", "faces", "k", "new wall s (runs)", "new peak MiB",
+                                            "baseline wall s (runs)", "baseline peak MiB", "baseline/new",
+                                            "Rand index", "identical"], model_rows))
+    return "\n".join(lines)
+
+
+# ---------------------------------------------------------------------------------------------
+# Main
+# ---------------------------------------------------------------------------------------------
+
+
+def export_baseline(ref: str, folder: Path) -> str:
+    """Export commit ``ref`` of the repository into ``folder`` (``git archive | tar -x``); its sha."""
+    sha = common.git("rev-parse", "--verify", "--quiet", f"{ref}^{{commit}}")
+    if not sha:
+        sys.exit(f"bench_scaling: --baseline {ref}: not a commit of {common.REPO}")
+    folder.mkdir(parents=True)
+    archive = subprocess.Popen(["git", "archive", sha], cwd=common.REPO, stdout=subprocess.PIPE)
+    untar = subprocess.run(["tar", "-x", "-C", str(folder)], stdin=archive.stdout)
+    archive.stdout.close()
+    if archive.wait() != 0 or untar.returncode != 0:
+        sys.exit(f"bench_scaling: cannot export {ref} ({sha}) with git archive")
+    return sha
+
+
+def parse_args(argv: list[str] | None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--rows", default=",".join(DEFAULT_ROWS),
+                        help=f"rows, comma separated, of {', '.join(ROWS)} (default {','.join(DEFAULT_ROWS)})")
+    parser.add_argument("--with-42m", action="store_true", help="add the 42.6M-face row (new code only)")
+    parser.add_argument("--models", default=None, help="PSB model ids of the psb row (default all)")
+    parser.add_argument("--repeats", type=int, default=3, help="runs per case and version (default 3)")
+    parser.add_argument("--psb-repeats", type=int, default=None,
+                        help="runs per PSB model and version (default --repeats; the row's median is over "
+                             "the models anyway)")
+    base = parser.add_mutually_exclusive_group()
+    base.add_argument("--baseline", default=None,
+                      help="git ref of the baseline (default the commit recorded in --output, else HEAD)")
+    base.add_argument("--no-baseline", action="store_true", help="run the new code only")
+    parser.add_argument("--timeout", type=float, default=3600.0, help="seconds before a run is killed")
+    parser.add_argument("--resume", action="store_true",
+                        help="reuse the cases a previous, interrupted run with the same settings finished")
+    parser.add_argument("--output", type=Path, default=common.RESULTS / "scaling.md")
+    args = parser.parse_args(argv)
+    args.rows = list(dict.fromkeys(common.parse_ids(args.rows) + (["big42m"] if args.with_42m else [])))
+    unknown = [r for r in args.rows if r not in ROWS]
+    args.psb_repeats = args.repeats if args.psb_repeats is None else args.psb_repeats
+    if unknown or min(args.repeats, args.psb_repeats) < 1:
+        parser.error(f"unknown rows {', '.join(unknown)}" if unknown else "--repeats must be at least 1")
+    return args
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--sizes", default=",".join(map(str, SIZES)), help="face counts, comma separated")
-    parser.add_argument("--repeats", type=int, default=3)
-    parser.add_argument("--output", type=Path, default=common.RESULTS / "scaling.md")
-    args = parser.parse_args(argv)
-    sizes = [int(s) for s in args.sizes.split(",")]
-
-    source = common.data_root() / "meshes" / "horse.ply"
-    if not source.exists():
-        print(f"bench_scaling: skipped: {source} not found (set MULTINMF_DATA to the folder holding "
-              "meshes/horse.ply)", file=sys.stderr)
-        return 0
-    cache = common.cache_dir()
-    load_before = os.getloadavg()
-    rows = []
+    args = parse_args(argv)
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(128 + signal.SIGTERM))  # clean up the work folder
+    snapshot = common.CodeSnapshot.take()
+    cache = common.cache_dir() / "bench"
+    cache.mkdir(parents=True, exist_ok=True)
+    load_before, stopwatch = os.getloadavg(), common.Stopwatch()
     with tempfile.TemporaryDirectory(prefix="multinmf-bench-") as tmp:
-        for faces in sizes:
-            start = time.perf_counter()
-            cached = mesh_file(source, faces, cache).exists()
-            mesh_path = build_mesh(source, faces, cache)
-            if not cached:
-                print(f"built {mesh_path} in {time.perf_counter() - start:.1f} s", file=sys.stderr)
-            runs = []
-            for repeat in range(args.repeats):
-                run = run_once(mesh_path, Path(tmp))
-                runs.append(run)
-                print(f"{faces:>9,} faces  run {repeat + 1}/{args.repeats}: {run['wall']:6.2f} s wall, "
-                      f"{run['rss'] / 1024**2:6.0f} MiB peak", file=sys.stderr)
-            rows.append({"faces": int(runs[0]["summary"]["n_faces"]), "runs": runs})
-    text, result = report(rows, args.repeats, load_before, os.getloadavg())
-    args.output.parent.mkdir(parents=True, exist_ok=True)
-    args.output.write_text(text)
-
-    for faces, m in result["medians"].items():
-        print(f"{faces:>9,} faces: {m['wall']:6.2f} s wall (median of {args.repeats}), "
-              f"{m['rss'] / 1024**2:6.0f} MiB peak RSS")
-    print(f"slope (log-log, >= {SLOPE_FROM:,} faces): {result['slope']:.3f}")
-    for what, value, ok in result["checks"]:
-        print(f"{'PASS' if ok else 'FAIL'}: {what}: {value}")
-    print(f"wrote {args.output}")
+        work = Path(tmp)
+        versions = [Version("new", common.REPO)]
+        baseline, ref = None, None
+        if not args.no_baseline:
+            ref = args.baseline or recorded_commit(args.output) or "HEAD"
+            baseline = export_baseline(ref, work / "baseline")
+            versions.insert(0, Version("baseline", work / "baseline"))
+            common.log(f"baseline {ref} = {baseline[:12]} exported to {work / 'baseline'}")
+        for version in versions:
+            version.check(work)
+        cases = [case for name in args.rows for case in cases_of(ROWS[name], args, cache, work)]
+        output_key = hashlib.sha1(str(args.output.resolve()).encode()).hexdigest()[:10]
+        checkpoint = common.Checkpoint(cache / f"checkpoint-{output_key}.jsonl", snapshot.fingerprint,
+                                       json.dumps([baseline, args.repeats, args.psb_repeats, args.timeout]))
+        done = checkpoint.load() if args.resume else {}
+        if not args.resume:
+            checkpoint.reset()
+        results = []
+        for number, case in enumerate(cases, 1):
+            result = done.get(case.id)
+            if result is None:
+                common.log(f"case {number}/{len(cases)}: {case.id} ({case.mesh.name}, k={case.k})")
+                chosen = [v for v in versions if case.row.with_baseline or v.name == "new"]
+                repeats = args.psb_repeats if case.row.name == "psb" else args.repeats
+                result = measure_case(case, chosen, repeats, work, args.timeout)
+                checkpoint.add(result)
+            results.append(result)
+    setup = {"snapshot": snapshot, "head": common.git("rev-parse", "HEAD"), "baseline": baseline,
+             "baseline_ref": ref, "repeats": args.repeats, "psb_repeats": args.psb_repeats, "load_before": load_before,
+             "load_after": os.getloadavg(), "elapsed": stopwatch()}
+    common.write_markdown(args.output, report(results, setup))
+    checkpoint.remove()
     return 0
 
 

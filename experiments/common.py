@@ -362,6 +362,126 @@ def failure_row(fn: Callable[[tuple], dict[str, Any]]) -> Callable[[tuple], dict
 
 
 # ---------------------------------------------------------------------------------------------
+# Whole-process measurement: wall time and the peak memory of a process tree
+# ---------------------------------------------------------------------------------------------
+
+#: Seconds between two samples of the resident sets of a measured process tree.
+SAMPLE_SECONDS = 0.05
+PAGE_BYTES = os.sysconf("SC_PAGE_SIZE") if hasattr(os, "sysconf") else 4096
+
+
+@dataclass
+class ProcessRun:
+    """One finished child process and what it cost.
+
+    ``tree_peak`` is the largest sum of the resident sets (``/proc/PID/statm`` resident pages,
+    the same figure as ``VmRSS``: anonymous, file-mapped and shared pages) of the process and
+    all its descendants, sampled every :data:`SAMPLE_SECONDS`; pages shared by several
+    processes of the tree count once per process. ``max_rss`` is the kernel's peak resident set
+    of the largest single process of the tree (``wait4`` rusage, exact but per process).
+    """
+
+    returncode: int
+    wall: float  #: seconds, start to exit
+    cpu: float  #: user + system seconds of the process and its reaped descendants
+    tree_peak: int  #: bytes
+    max_rss: int  #: bytes
+    stderr: str
+
+    @property
+    def peak(self) -> int:
+        """Peak memory of the tree in bytes: the sampled sum, or the exact single-process peak
+        when a short spike fell between two samples."""
+        return max(self.tree_peak, self.max_rss)
+
+
+def _children_by_parent() -> dict[int, list[int]]:
+    """Child pids of every process (``/proc/PID/stat``; this kernel has no ``task/*/children``)."""
+    children: dict[int, list[int]] = {}
+    for entry in os.scandir("/proc"):
+        if not entry.name.isdigit():
+            continue
+        try:
+            with open(f"/proc/{entry.name}/stat", "rb") as handle:
+                text = handle.read()
+        except OSError:  # exited between the listing and the read
+            continue
+        parent = int(text[text.rindex(b")") + 2:].split(maxsplit=2)[1])  # comm may hold spaces
+        children.setdefault(parent, []).append(int(entry.name))
+    return children
+
+
+def tree_rss(root: int) -> int:
+    """Sum of the resident sets of process ``root`` and all its descendants, in bytes."""
+    children = _children_by_parent()
+    total, stack = 0, [root]
+    while stack:
+        pid = stack.pop()
+        stack.extend(children.get(pid, ()))
+        try:
+            with open(f"/proc/{pid}/statm", "rb") as handle:
+                total += int(handle.read().split()[1]) * PAGE_BYTES
+        except (OSError, IndexError):
+            continue
+    return total
+
+
+def run_measured(command: Sequence[str], env: dict[str, str] | None = None, cwd: Path | None = None,
+                 timeout: float | None = None) -> ProcessRun:
+    """Run ``command`` to its end, sampling its process tree's memory; stdout is discarded.
+
+    The child starts a session of its own, so that a run past ``timeout`` seconds, or one whose
+    wait is interrupted, is killed with every process it started (and nothing else).
+    """
+    import signal
+    import subprocess
+    import tempfile
+    import threading
+
+    with tempfile.TemporaryFile() as errors:
+        start = time.perf_counter()
+        child = subprocess.Popen(list(command), env=env, cwd=cwd, stdin=subprocess.DEVNULL,
+                                 stdout=subprocess.DEVNULL, stderr=errors, start_new_session=True)
+        done, peak = threading.Event(), [0]
+
+        def sample() -> None:
+            while not done.is_set():
+                peak[0] = max(peak[0], tree_rss(child.pid))
+                done.wait(SAMPLE_SECONDS)
+
+        def kill() -> None:
+            try:
+                os.killpg(child.pid, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
+
+        sampler = threading.Thread(target=sample, daemon=True)
+        sampler.start()
+        timer = threading.Timer(timeout, kill) if timeout else None
+        if timer:
+            timer.start()
+        try:
+            _, status, usage = os.wait4(child.pid, 0)
+        except BaseException:  # interrupted (Ctrl-C, SIGTERM): the child's session is not ours to leave
+            kill()
+            os.waitpid(child.pid, 0)
+            raise
+        wall = time.perf_counter() - start
+        done.set()
+        if timer:
+            timer.cancel()
+        sampler.join()
+        child.returncode = os.waitstatus_to_exitcode(status)
+        errors.seek(0)
+        text = errors.read().decode(errors="replace")
+    if timer and child.returncode == -signal.SIGKILL and wall >= timeout:
+        text += f"\nkilled after the timeout of {timeout:g} s"
+    rss_unit = 1 if sys.platform == "darwin" else 1024  # Linux reports KiB
+    return ProcessRun(child.returncode, wall, usage.ru_utime + usage.ru_stime, peak[0],
+                      usage.ru_maxrss * rss_unit, text)
+
+
+# ---------------------------------------------------------------------------------------------
 # Reports
 # ---------------------------------------------------------------------------------------------
 
@@ -399,7 +519,8 @@ def _now() -> str:
     return _dt.datetime.now().astimezone().strftime("%Y-%m-%d %H:%M %Z")
 
 
-def _git(*args: str) -> str | None:
+def git(*args: str) -> str | None:
+    """Output of ``git ARGS`` in the repository (None when git fails); read-only commands only."""
     import subprocess
 
     try:  # --no-optional-locks: never take the index lock (others may be using the checkout)
@@ -450,9 +571,9 @@ class CodeSnapshot:
                 importlib.import_module(name)
             except ImportError:
                 pass
-        status = _git("status", "--porcelain", "--", "multinmf") or ""
+        status = git("status", "--porcelain", "--", "multinmf") or ""
         dirty = sorted(line[3:] for line in status.splitlines() if line.strip())
-        commit = _git("rev-parse", "--short", "HEAD")
+        commit = git("rev-parse", "--short", "HEAD")
         return cls(commit.strip() if commit else None, dirty, _package_digests())
 
     @property

@@ -18,7 +18,7 @@ __version__ = "0.1.0"
 _PUBLIC = {
     "segment": "api",
     "segment_many": "api",
-    "NMFSegmenter": "api",
+    "NMFSegmenter": "estimator",
     "SegmentationSolver": "api",
     "Segmentation": "result",
     "load_mesh": "formats",

@@ -1,5 +1,5 @@
-"""The public API: a solver that keeps a mesh's k-independent work, the function twins
-:func:`segment` and :func:`segment_many`, and the scikit-learn estimator :class:`NMFSegmenter`.
+"""The public API: a solver that keeps a mesh's k-independent work and the function twins
+:func:`segment` and :func:`segment_many` (the scikit-learn estimator is in :mod:`multinmf.estimator`).
 
 ``resolution="full"`` runs the paper's method on the mesh itself: dual graph -> local distances
 -> all-pairs geodesic distances -> affinity -> Markov matrix ``S = D^-1 A`` (implicit) -> sparse
@@ -20,7 +20,6 @@ from functools import cached_property
 from typing import Any, Callable, Sequence
 
 import numpy as np
-from sklearn.base import BaseEstimator
 
 from .affinity import PROXY_ADVICE, AffinityProblem, prepare_affinities
 from .errors import ParameterError
@@ -29,25 +28,26 @@ from .formats import as_mesh
 from .graph import dual_graph
 from .labels import argmax_labels, finalize_labels
 from .multires import build_proxy, segment_with_proxy
-from .params import DEFAULTS, PREPARE, keyword_parameters, make_params, numpydoc_parameters, specs
+from .params import PREPARE, keyword_parameters, make_params, numpydoc_parameters, specs
 from .progress import Timer
 from .result import Segmentation, make_segmentation
 
-__all__ = ["NMFSegmenter", "SegmentationSolver", "segment", "segment_many"]
+__all__ = ["SegmentationSolver", "segment", "segment_many", "with_pipeline_keywords"]
 
 
-def _with_pipeline_keywords(function: Callable) -> Callable:
+def with_pipeline_keywords(function: Callable) -> Callable:
     """Give ``function`` (which takes ``**params``) the explicit keyword signature of every pipeline
     parameter, and fill the ``{parameters}`` line of its docstring with their documentation."""
     signature = inspect.signature(function)
     fixed = [p for p in signature.parameters.values() if p.kind is not p.VAR_KEYWORD]
     function.__signature__ = signature.replace(parameters=[*fixed, *keyword_parameters()])
     if function.__doc__:
-        function.__doc__ = _document(function.__doc__)
+        function.__doc__ = document_parameters(function.__doc__)
     return function
 
 
-def _document(doc: str) -> str:
+def document_parameters(doc: str) -> str:
+    """``doc`` with its ``{parameters}`` line replaced by the numpydoc of every pipeline parameter."""
     line = re.search(r"^([ \t]*)\{parameters\}$", doc, re.MULTILINE)
     return doc[:line.start()] + textwrap.indent(numpydoc_parameters(), line.group(1)) + doc[line.end():]
 
@@ -96,7 +96,9 @@ class SegmentationSolver:
         """The candidate affinity problems of the mesh (of its proxy at ``multires``)."""
         if self.proxy is None:
             return prepare_affinities(self.mesh, **self.params.affinity_options())
-        return prepare_affinities(self.proxy.mesh, **self.params.affinity_options(), advice=PROXY_ADVICE)
+        # the proxy's distances are equal up to float32 rounding with fewer Dijkstra sources
+        return prepare_affinities(self.proxy.mesh, **self.params.affinity_options(), advice=PROXY_ADVICE,
+                                  exact_distances=False)
 
     def check_k(self, n_segments: Any) -> int | str:
         """Validate a number of segments against the mesh (and the proxy); ``"auto"`` passes."""
@@ -151,11 +153,11 @@ class SegmentationSolver:
                                  params, info={"chosen_affinity": problem.kind})
 
 
-_with_pipeline_keywords(SegmentationSolver.__init__)
-SegmentationSolver.__doc__ = _document(SegmentationSolver.__doc__)
+with_pipeline_keywords(SegmentationSolver.__init__)
+SegmentationSolver.__doc__ = document_parameters(SegmentationSolver.__doc__)
 
 
-@_with_pipeline_keywords
+@with_pipeline_keywords
 def segment_many(mesh: Any, F: Any = None, n_segments: Sequence[int | str] = (5,), *,
                  map_patches: Callable = map, **params: Any) -> list[Segmentation]:
     """Segment one mesh for several k, computing distances and affinity only once.
@@ -183,7 +185,7 @@ def segment_many(mesh: Any, F: Any = None, n_segments: Sequence[int | str] = (5,
     return SegmentationSolver(mesh, map_patches=map_patches, **params).segment_many(ks)
 
 
-@_with_pipeline_keywords
+@with_pipeline_keywords
 def segment(mesh: Any, F: Any = None, n_segments: int | str = 5, *, map_patches: Callable = map,
             **params: Any) -> Segmentation:
     """Function twin of :class:`NMFSegmenter`: segment a mesh and return a :class:`Segmentation`.
@@ -204,65 +206,3 @@ def segment(mesh: Any, F: Any = None, n_segments: int | str = 5, *, map_patches:
     Segmentation
     """
     return segment_many(mesh, F, [n_segments], map_patches=map_patches, **params)[0]
-
-
-class NMFSegmenter(BaseEstimator):
-    """Segment a triangle mesh into parts with sparse NMF of its face-affinity Markov matrix.
-
-    A scikit-learn estimator (``get_params``, ``set_params``, ``clone``, repr); ``fit`` takes a
-    mesh instead of a data matrix. To segment one mesh for several k, use
-    :class:`SegmentationSolver`.
-
-    Parameters
-    ----------
-    n_segments : int or "auto", default 5
-        Rank k of the factorisation (the number of parts sought); ``"auto"`` picks k ≤ 12 from
-        the largest eigengap of the normalised affinity.
-    {parameters}
-
-    Attributes
-    ----------
-    labels_ : (n_faces,) int64 array
-        Region per input face, 0 = largest.
-    memberships_ : (k, n_faces) float32 array
-        Soft memberships H, columns summing to 1.
-    basis_ : (n, k) float32 array or None
-        The NMF basis W.
-    objective_ : (n_iter_ + 1,) float64 array
-    n_iter_ : int
-    n_regions_ : int
-    timings_ : dict of str to float
-        Seconds per stage.
-    segmentation_ : Segmentation
-    """
-
-    def __init__(self, n_segments: int | str = 5, **params: Any) -> None:
-        unknown = sorted(set(params) - set(DEFAULTS))
-        if unknown:
-            raise TypeError(f"NMFSegmenter got unexpected keyword argument(s): {', '.join(unknown)}")
-        self.n_segments = n_segments
-        for name, default in DEFAULTS.items():
-            setattr(self, name, params.get(name, default))
-
-    def fit(self, mesh: Any, F: Any = None) -> "NMFSegmenter":
-        """Segment ``mesh`` (a Mesh, trimesh.Trimesh, file path, or vertices with ``F``)."""
-        params = self.get_params()
-        k = params.pop("n_segments")
-        result = segment(mesh, F, k, **params)
-        self.segmentation_ = result
-        self.labels_ = result.labels
-        self.memberships_ = result.memberships
-        self.basis_ = result.basis
-        self.objective_ = result.objective
-        self.n_iter_ = result.n_iter
-        self.n_regions_ = result.n_regions
-        self.timings_ = result.timings
-        return self
-
-    def fit_predict(self, mesh: Any, F: Any = None) -> np.ndarray:
-        """Segment ``mesh`` and return ``labels_``."""
-        return self.fit(mesh, F).labels_
-
-
-_with_pipeline_keywords(NMFSegmenter.__init__)
-NMFSegmenter.__doc__ = _document(NMFSegmenter.__doc__)

@@ -6,6 +6,8 @@ decimation neither stalls nor leaves uneven faces; see :func:`decimate`.
 
 from __future__ import annotations
 
+from typing import Sequence
+
 import fast_simplification
 import numpy as np
 
@@ -19,15 +21,16 @@ def decimate(vertices: np.ndarray, faces: np.ndarray, target: int) -> tuple[np.n
     collapse onto a point where a neighbour already sits makes a zero-normal triangle, which its
     flip test rejects (quadric decimation of a subdivided, piecewise planar mesh, for instance,
     stacks vertices on the intersections of the original planes). Its error thresholds are
-    absolute, so it also stalls on large coordinates. So, before decimating, edges shorter than
-    ``_WELD_FRACTION`` of the mean edge length are collapsed (degenerate and duplicate triangles
-    dropped), an input more than ``_CLUSTER_RATIO`` times the target is reduced to about
-    ``_CLUSTER_FACES`` times the target by vertex clustering on a grid (:func:`_cluster_vertices`),
-    and the mesh is moved and scaled to a fixed box (``_BOX_EXPONENT``); decimation then runs in up to
-    ``_QEM_PASSES`` passes (each re-initialises the normals its flip test compares against),
-    welding again between passes, until the face count is within ``_TOLERANCE`` of the target.
-    Shapes no collapse can simplify (repeated triangles, fans around one edge) are reduced by
-    :func:`_unstall`.
+    absolute, so it also stalls on large coordinates. So an input more than ``_CLUSTER_RATIO``
+    times the target is first reduced to about ``_CLUSTER_FACES`` times the target by vertex
+    clustering on a grid (:func:`_cluster_vertices`, which merges the short edges inside its cells
+    too; an input ``_FINE_CELLS`` times larger still is merged cell by cell on a finer grid before,
+    :func:`_merge_cells`); otherwise edges shorter than ``_WELD_FRACTION`` of the mean edge length are collapsed
+    (degenerate and duplicate triangles dropped). The mesh is then moved and scaled to a fixed box
+    (``_BOX_EXPONENT``), and decimation runs in up to ``_QEM_PASSES`` passes (each re-initialises
+    the normals its flip test compares against), welding again between passes, until the face
+    count is within ``_TOLERANCE`` of the target. Shapes no collapse can simplify (repeated
+    triangles, fans around one edge) are reduced by :func:`_unstall`.
 
     Parameters
     ----------
@@ -45,18 +48,78 @@ def decimate(vertices: np.ndarray, faces: np.ndarray, target: int) -> tuple[np.n
         At most about ``_TOLERANCE * target`` faces, unless the surface cannot be simplified
         further without turning triangles over.
     """
+    faces = np.asarray(faces).reshape(-1, 3)
+    return decimate_parts(vertices, faces, np.zeros(len(faces), dtype=np.int64), [target])[0]
+
+
+def decimate_parts(vertices: np.ndarray, faces: np.ndarray, part: np.ndarray,
+                   targets: Sequence[int]) -> list[tuple[np.ndarray, np.ndarray]]:
+    """:func:`decimate` every part of a mesh to its own target, the large parts clustered in one pass.
+
+    The parts more than ``_CLUSTER_RATIO`` times their targets are clustered together, on one grid
+    sized for ``_CLUSTER_FACES`` times their summed targets (the cell suits every part whose
+    target is in proportion to its area), straight from ``faces``: at ten million faces a pass
+    over each part to compact, weld and cluster it costs several times the quadric decimation.
+
+    Parameters
+    ----------
+    vertices : (n, 3) float array
+    faces : (f, 3) int array
+        Welded triangles indexing ``vertices``.
+    part : (f,) int array
+        The part of each face, in ``[0, len(targets))``.
+    targets : sequence of int
+        Face count sought for each part; parts with a target of 0 are left out.
+
+    Returns
+    -------
+    list of (V, F)
+        :func:`decimate`'s ``(V, F)`` of each part with a positive target, in part order.
+    """
     faces = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
+    part, targets = np.asarray(part, dtype=np.int64), np.asarray(targets, dtype=np.int64)
     proper = (faces[:, 0] != faces[:, 1]) & (faces[:, 1] != faces[:, 2]) & (faces[:, 2] != faces[:, 0])
     if not proper.all():
-        faces = faces[proper]
-    V, F = _compact(np.asarray(vertices, dtype=np.float64), faces)
-    if len(F) <= target:
-        return V, F
-    V, F = _weld_short_edges(V, F)
-    if len(F) > _CLUSTER_RATIO * target:
-        V_clustered, F_clustered = _cluster_vertices(V, F, _CLUSTER_FACES * target)
-        if len(F_clustered) >= target:  # a surface folded far beyond its box can collapse to nothing
-            V, F = V_clustered, F_clustered
+        faces, part = faces[proper], part[proper]
+    vertices = np.asarray(vertices, dtype=np.float64)
+    counts = np.bincount(part, minlength=len(targets))
+    large = (targets > 0) & (counts > _CLUSTER_RATIO * targets)
+    pieces = _clustered_pieces(vertices, faces, part, targets, large) if large.any() else {}
+    left = [p for p in np.flatnonzero(targets > 0) if p not in pieces]
+    if left:
+        order = np.argsort(part, kind="stable")
+        starts = np.r_[0, np.cumsum(counts)]
+        for p in left:
+            V, F = _compact(vertices, faces[order[starts[p]:starts[p + 1]]])
+            pieces[p] = (V, F) if len(F) <= targets[p] else _simplify(*_weld_short_edges(V, F), int(targets[p]))
+    return [pieces[p] for p in np.flatnonzero(targets > 0)]
+
+
+def _clustered_pieces(vertices: np.ndarray, faces: np.ndarray, part: np.ndarray, targets: np.ndarray,
+                      large: np.ndarray) -> dict[int, tuple[np.ndarray, np.ndarray]]:
+    """The parts where ``large`` is true, clustered on one grid, then each decimated: ``{part: (V, F)}``,
+    without the parts that clustering folded below their targets."""
+    in_large = large[part]
+    if not in_large.all():
+        faces, part = faces[in_large], part[in_large]
+    n_faces = _CLUSTER_FACES * int(targets[large].sum())
+    if len(faces) > _FINE_CELLS * n_faces:
+        merged_V, merged_F, source = _merge_cells(vertices, faces, part, _FINE_CELLS * n_faces)
+        if len(merged_F) >= n_faces:  # a surface folded far beyond its box can collapse to nothing
+            vertices, faces, part = merged_V, merged_F, part.take(source)
+    V, F, source = _cluster_vertices(vertices, faces, n_faces)
+    part_of_face = part.take(source)
+    pieces = {}
+    for p in np.flatnonzero(large):
+        V_part, F_part = _compact(V, F[part_of_face == p])
+        if len(F_part) >= targets[p]:  # a surface folded far beyond its box can collapse to nothing
+            pieces[p] = _simplify(V_part, F_part, int(targets[p]))
+    return pieces
+
+
+def _simplify(vertices: np.ndarray, faces: np.ndarray, target: int) -> tuple[np.ndarray, np.ndarray]:
+    """The quadric decimation passes of :func:`decimate` on a compact, welded mesh, in a fixed box."""
+    V, F = vertices, faces
     origin, exponent = V.min(axis=0), _box_exponent(V)
     V = np.ldexp(V - origin, exponent)
     for _ in range(_QEM_PASSES):
@@ -86,6 +149,12 @@ _WELD_FRACTION = 1e-2
 _CLUSTER_RATIO = 8
 #: ... down to about this many times the target.
 _CLUSTER_FACES = 4
+#: decimate: inputs over this many times the clustered face count are first merged cell by cell, on
+#: a grid with this many times more cells, whether the vertices of a cell are connected or not (a
+#: sort of the vertices in place of connected components over all the mesh edges, which cost
+#: seconds at ten million faces); the sides of a part thinner than a fine cell (a quarter of a
+#: clustering cell) can merge there.
+_FINE_CELLS = 16
 #: decimate: a result over this many times the target has stalled (repeated triangles, fans
 #: of triangles around one edge: shapes no collapse can simplify); see :func:`_unstall`.
 _STALLED = 2
@@ -118,13 +187,13 @@ def _unstall(vertices: np.ndarray, faces: np.ndarray, target: int) -> tuple[np.n
     the vertices of each cell of a grid a fraction of its box wide (connected or not, unlike
     :func:`_cluster_vertices`), coarser each time, while the result is over the target and not
     empty."""
-    V, F = _merge_connected(vertices, faces, np.zeros(0, np.int64), np.zeros(0, np.int64))
+    V, F, _ = _merge_connected(vertices, faces, np.zeros(0, np.int64), np.zeros(0, np.int64))
     cells_across = np.sqrt(target)
     while len(F) > _STALLED * target and cells_across >= 1:
         h = float(np.ptp(V, axis=0).max()) / cells_across
         cell = np.floor((V - V.min(axis=0)) / h).astype(np.int64) if h > 0 else np.zeros_like(V, np.int64)
         _, first, same_cell = np.unique(cell, axis=0, return_index=True, return_inverse=True)
-        V_clustered, F_clustered = _merge_connected(V, F, np.arange(len(V)), first[same_cell.ravel()])
+        V_clustered, F_clustered, _ = _merge_connected(V, F, np.arange(len(V)), first[same_cell.ravel()])
         if len(F_clustered) == 0:
             break
         V, F = V_clustered, F_clustered
@@ -150,7 +219,7 @@ def _weld_short_edges(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarr
     short = length < _WELD_FRACTION * length.mean()
     if not short.any():
         return vertices, faces
-    return _merge_connected(vertices, faces, *_edge_ends(faces, short.reshape(-1, 3)))
+    return _merge_connected(vertices, faces, *_edge_ends(faces, short.reshape(-1, 3)))[:2]
 
 
 def _edge_ends(faces: np.ndarray, chosen: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -174,27 +243,19 @@ def _next_corners(faces: np.ndarray) -> np.ndarray:
     return rolled
 
 
-def _cluster_vertices(vertices: np.ndarray, faces: np.ndarray, n_faces: int) -> tuple[np.ndarray, np.ndarray]:
-    """Vertex clustering on a grid sized for about ``n_faces`` faces.
+def _cluster_vertices(vertices: np.ndarray, faces: np.ndarray,
+                      n_faces: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Vertex clustering on a grid sized for about ``n_faces`` faces: ``(V, F, source)``, ``source``
+    the index in ``faces`` of each face of ``F``.
 
     A cell's vertices merge when they are connected by edges inside the cell, so two sheets that
     pass through one cell (the sides of a thin part) stay apart. About three faces per cell of
     area ``h^2`` come out (a surface crosses more cells than its area suggests, and each cluster
     vertex has about two faces).
     """
-    stride = max(1, len(faces) // 100_000)  # the area of a regular sample is plenty for a cell size
-    sample = faces[::stride]
-    a, b, c = (vertices[sample[:, i]] for i in range(3))
-    cross = np.cross(b - a, c - a)
-    area = 0.5 * np.sqrt(np.einsum("ij,ij->i", cross, cross)).sum() * (len(faces) / len(sample))
-    h = np.sqrt(3.0 * area / max(n_faces, 1))
-    if not h > 0:
-        return vertices, faces
-    cell = vertices - vertices.min(axis=0)
-    cell /= h
-    cell = np.floor(cell, out=cell).astype(np.int64)
-    dims = cell.max(axis=0) + 1
-    cell_id = (cell[:, 0] * dims[1] + cell[:, 1]) * dims[2] + cell[:, 2]
+    cell_id = _grid_cells(vertices, faces, n_faces)
+    if cell_id is None:
+        return vertices, faces, np.arange(len(faces))
     inside = np.empty(faces.shape, dtype=bool)  # inside[f, c]: the edge from corner c to corner c + 1
     for block in blocks(len(faces)):
         corner_cell = cell_id.take(faces[block])
@@ -203,20 +264,73 @@ def _cluster_vertices(vertices: np.ndarray, faces: np.ndarray, n_faces: int) -> 
     return _merge_connected(vertices, faces, *_edge_ends(faces, inside))
 
 
+def _grid_cells(vertices: np.ndarray, faces: np.ndarray, n_faces: int) -> np.ndarray | None:
+    """(n,) int64 cell of each vertex on a grid sized for about ``n_faces`` faces of the surface
+    ``faces`` (cells of area ``h^2`` hold about three faces: see :func:`_cluster_vertices`), or
+    None when the faces have no area."""
+    if len(faces) == 0:
+        return None
+    stride = max(1, len(faces) // 100_000)  # the area of a regular sample is plenty for a cell size
+    sample = faces[::stride]
+    a, b, c = (vertices[sample[:, i]] for i in range(3))
+    cross = np.cross(b - a, c - a)
+    area = 0.5 * np.sqrt(np.einsum("ij,ij->i", cross, cross)).sum() * (len(faces) / len(sample))
+    h = np.sqrt(3.0 * area / max(n_faces, 1))
+    if not h > 0:
+        return None
+    cell_id = np.zeros(len(vertices), dtype=np.int64)
+    for k in range(3):  # cell_id = (cell_0 * dims_1 + cell_1) * dims_2 + cell_2, one (n,) column at a time
+        cell = vertices[:, k] - vertices[:, k].min()
+        cell /= h
+        cell = np.floor(cell, out=cell).astype(np.int64)
+        cell_id *= int(cell.max()) + 1
+        cell_id += cell
+    return cell_id
+
+
+def _merge_cells(vertices: np.ndarray, faces: np.ndarray, part: np.ndarray,
+                 n_faces: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Merge the vertices of each part in each cell of a grid sized for about ``n_faces`` faces,
+    connected or not: ``(V, F, source)`` as :func:`_cluster_vertices` (a vertex that two parts
+    share goes with one of them)."""
+    cell_id = _grid_cells(vertices, faces, n_faces)
+    if cell_id is None:
+        return vertices, faces, np.arange(len(faces))
+    vertex_part = np.zeros(len(vertices), dtype=np.int64)
+    vertex_part[faces] = part[:, None]
+    cell_id *= int(part.max()) + 1
+    cell_id += vertex_part
+    cells, group = np.unique(cell_id, return_inverse=True)
+    return _merge_groups(vertices, faces, len(cells), group)
+
+
 def _merge_connected(vertices: np.ndarray, faces: np.ndarray, a: np.ndarray,
-                     b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Merge the vertices joined by the edges ``(a, b)`` into their means.
+                     b: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Merge the vertices joined by the edges ``(a, b)`` into their means: ``(V, F, kept)``, ``kept``
+    the index in ``faces`` of each face of ``F``.
 
     Degenerate triangles are dropped; triangles left on the same three vertices are kept once,
     except that a pair of opposite orientations (a flat fin) goes altogether.
     """
-    n_groups, group = _joined_groups(len(vertices), a, b)
+    return _merge_groups(vertices, faces, *_joined_groups(len(vertices), a, b))
+
+
+def _merge_groups(vertices: np.ndarray, faces: np.ndarray, n_groups: int,
+                  group: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Merge the vertices of each of ``n_groups`` groups (``group``: (n,) the group of each vertex)
+    into their means, and the faces as :func:`_merge_connected` does."""
     count = np.bincount(group, minlength=n_groups)
     V = np.stack([np.bincount(group, vertices[:, k], n_groups) for k in range(3)], axis=1) / count[:, None]
-    F = group.take(faces)
-    F = F[(F[:, 0] != F[:, 1]) & (F[:, 1] != F[:, 2]) & (F[:, 2] != F[:, 0])]
+    kept, F = [], []
+    for block in blocks(len(faces)):  # most faces of a fine mesh fold: a block at a time, no (f, 3) copy
+        block_F = group.take(faces[block])
+        proper = np.flatnonzero((block_F[:, 0] != block_F[:, 1]) & (block_F[:, 1] != block_F[:, 2])
+                                & (block_F[:, 2] != block_F[:, 0]))
+        kept.append(proper + block.start)
+        F.append(block_F[proper])
+    kept, F = np.concatenate(kept or [np.zeros(0, np.int64)]), np.concatenate(F or [np.zeros((0, 3), np.int64)])
     if not _may_repeat(F):
-        return _compact(V, F)
+        return *_compact(V, F), kept
     order = np.argsort(F, axis=1)
     key = np.take_along_axis(F, order, axis=1)
     # +1 when the sorted corners are a rotation of the triangle's own order, -1 otherwise
@@ -228,8 +342,8 @@ def _merge_connected(vertices: np.ndarray, faces: np.ndarray, a: np.ndarray,
     same = np.cumsum(starts) - 1
     net = np.bincount(same, weights=parity[sort])
     candidate = np.flatnonzero(parity[sort] == np.sign(net)[same])  # majority orientation
-    first = candidate[np.unique(same[candidate], return_index=True)[1]]
-    return _compact(V, F[np.sort(sort[first])])
+    first = np.sort(sort[candidate[np.unique(same[candidate], return_index=True)[1]]])
+    return *_compact(V, F[first]), kept[first]
 
 
 def _joined_groups(n: int, a: np.ndarray, b: np.ndarray) -> tuple[int, np.ndarray]:

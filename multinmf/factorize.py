@@ -19,6 +19,14 @@ from .progress import progress_bar
 #: ``n_segments="auto"``: k from the largest eigengap of the normalised affinity.
 AUTO_K = "auto"
 AUTO_K_MAX = 12
+#: NMF of a multires proxy, where ``tol`` is left to the solver: its labels only start the
+#: boundary refinement at full resolution, so the iterations stop at a relative objective
+#: decrease of 0.3 % (about 60 % of the solver's 1e-3 iterations; 1e-2 moved some models' labels)
+#: and NNDSVD takes its SVD from a randomized range finder (the same singular vectors to four
+#: digits from 6 block products instead of ARPACK's ~43 single-vector ones). Full resolution keeps
+#: the solver's settings.
+PROXY_TOL = 3e-3
+PROXY_SVD = "randomized"
 
 
 @dataclass(frozen=True, eq=False)
@@ -166,6 +174,8 @@ def _factorize_block(affinity: np.ndarray, row_scale: np.ndarray, k: int, params
         return Factorization(result.memberships, None, np.zeros(0), 0)
     options = {name: getattr(params, name) for name in ("sparsity", "mu", "max_iter", "tol")
                if getattr(params, name) is not None}
+    if params.resolution == "multires":  # the proxy's NMF (the refinement's patches call sparse_nmf)
+        options = {"tol": PROXY_TOL, "svd": PROXY_SVD, **options}
     runs = restarts(params)
     total = None if params.max_iter is None else params.max_iter * len(runs)
     with progress_bar(total, f"NMF k={k}", params.progress, unit="it") as bar:

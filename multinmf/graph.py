@@ -1,4 +1,4 @@
-"""Dual graph of the faces, the local face distance, and all-pairs geodesic distances.
+"""Dual graph of the faces and the local face distance.
 
 The local distance between two faces that share an edge mixes a geodesic and an angular term
 (Katz & Tal 2003; Liu & Zhang 2004)::
@@ -19,11 +19,10 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from functools import cached_property
-from typing import Callable
 
 import numpy as np
 import scipy.sparse as sp
-from scipy.sparse.csgraph import connected_components, dijkstra
+from scipy.sparse.csgraph import connected_components
 
 from .mesh import Mesh
 from .validation import check_choice
@@ -136,9 +135,10 @@ def dual_graph(mesh: Mesh) -> DualGraph:
     F = mesh.welded_faces
     m = len(F)
     lo, hi, n_vertices = _half_edges(F)
-    key = lo.astype(np.int64)  # the edge (lo, hi) packed as lo * n_vertices + hi
-    key *= n_vertices
-    key += hi
+    vertex_bits = max(n_vertices - 1, 1).bit_length()
+    key = lo.astype(np.int64)  # the edge (lo, hi) packed as lo << vertex_bits | hi: sorts as (lo, hi)
+    key <<= vertex_bits
+    key |= hi
     keep = lo != hi  # an edge of a degenerate face joining a vertex to itself
     del lo, hi
     if keep.all():
@@ -168,7 +168,7 @@ def dual_graph(mesh: Mesh) -> DualGraph:
             second.append(np.maximum(a, b, out=b))
         else:
             members = order[group_starts[:, None] + np.arange(size)] // 3
-            edge = np.stack(np.divmod(key.take(group_starts), n_vertices), axis=1)
+            edge = _unpack(key.take(group_starts), vertex_bits)
             ring = _fan_ring(mesh.normalized.vertices, F, edge, members)
             nxt = np.roll(ring, -1, axis=1)
             first.append(np.minimum(ring, nxt).ravel())
@@ -182,20 +182,21 @@ def dual_graph(mesh: Mesh) -> DualGraph:
     valid = i != j
     if not valid.all():
         i, j, shared = i[valid], j[valid], shared[valid]
-    pair_key = i * np.int64(m)  # the pair (i, j) packed as i * m + j
-    pair_key += j
+    face_bits = max(m - 1, 1).bit_length()
+    pair_key = i << face_bits  # the pair (i, j) packed as i << face_bits | j
+    pair_key |= j
     order = np.argsort(pair_key)
     sorted_keys = pair_key.take(order)
     if (sorted_keys[1:] == sorted_keys[:-1]).any():
         # faces sharing several edges (duplicate faces): keep the shared edge of the smallest
         # edge group, then the lowest edge
         size = np.repeat(*zip(*group_sizes))[valid]
-        u, v = np.divmod(shared, n_vertices)
+        u, v = _unpack(shared, vertex_bits).T
         order = np.lexsort((v, u, size, j, i))
         sorted_keys = pair_key.take(order)
         first_of_pair = np.r_[True, sorted_keys[1:] != sorted_keys[:-1]]
         order, sorted_keys = order[first_of_pair], sorted_keys[first_of_pair]
-    return DualGraph(_unpack(sorted_keys, m), _unpack(shared.take(order), n_vertices), m)
+    return DualGraph(_unpack(sorted_keys, face_bits), _unpack(shared.take(order), vertex_bits), m)
 
 
 def _half_edges(faces: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
@@ -211,11 +212,11 @@ def _half_edges(faces: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
     return np.minimum(a, b, out=a).ravel(), hi.ravel(), n_vertices
 
 
-def _unpack(packed: np.ndarray, base: int) -> np.ndarray:
-    """(len(packed), 2) int64 array of ``divmod(packed, base)``."""
+def _unpack(packed: np.ndarray, bits: int) -> np.ndarray:
+    """(len(packed), 2) int64 array of ``(packed >> bits, packed & (2**bits - 1))``."""
     out = np.empty((len(packed), 2), dtype=np.int64)
-    np.floor_divide(packed, base, out=out[:, 0])
-    np.remainder(packed, base, out=out[:, 1])
+    np.right_shift(packed, bits, out=out[:, 0])
+    np.bitwise_and(packed, (1 << bits) - 1, out=out[:, 1])
     return out
 
 
@@ -321,54 +322,3 @@ def local_distances(
 def _normalised(x: np.ndarray) -> np.ndarray:
     mean = x.mean()
     return x / mean if mean > 0 else np.zeros_like(x)
-
-
-def geodesic_distances(
-    graph: DualGraph,
-    weights: np.ndarray,
-    *,
-    block_bytes: int = 64 << 20,
-    progress: Callable[[int], None] | None = None,
-) -> np.ndarray:
-    """All-pairs shortest-path distances over the dual graph.
-
-    Rows are computed by Dijkstra in blocks and stored as float32, so the peak memory stays at
-    the (m, m) float32 result plus one float64 block of about ``block_bytes``.
-
-    Parameters
-    ----------
-    graph : DualGraph
-    weights : (e,) float array
-        Local distance of each pair.
-    block_bytes : int
-        Size of one float64 block of rows.
-    progress : callable, optional
-        Called with the number of rows finished after each block.
-
-    Returns
-    -------
-    (m, m) float32 array
-        Symmetric; ``inf`` between faces in different components.
-    """
-    m = graph.n_faces
-    csr = graph.adjacency(weights)
-    out = np.empty((m, m), dtype=np.float32)
-    rows = max(1, block_bytes // (8 * m))
-    for start in range(0, m, rows):
-        stop = min(m, start + rows)
-        # the adjacency is symmetric: directed=True gives the same distances without scipy
-        # building the transpose for every block
-        out[start:stop] = dijkstra(csr, directed=True, indices=np.arange(start, stop))
-        if progress is not None:
-            progress(stop - start)
-    return out
-
-
-def full_distance_bytes(n_faces: int) -> int:
-    """Bytes needed by the full-resolution method on ``n_faces`` faces.
-
-    One (m, m) float32 matrix (distances, turned into affinities in place), one float64 block
-    of Dijkstra rows, and O(m) per-face arrays (about 2 KiB per face covers the mesh, the graph
-    and the NMF factors at k <= 20).
-    """
-    return 4 * n_faces * n_faces + (64 << 20) + 2048 * n_faces

@@ -16,7 +16,7 @@ from scipy.sparse.csgraph import connected_components, dijkstra
 from scipy.spatial import cKDTree
 
 from .graph import CREASE_ANGLE, ETA, DualGraph, local_distances, shared_edge_lengths
-from .mesh import Mesh
+from .mesh import Mesh, dense_ids
 
 #: Default smallest region, as a fraction of the surface area (the pipeline's
 #: ``min_region_fraction``, :class:`multinmf.params.Params`).
@@ -178,7 +178,7 @@ def merge_small_regions(
     (m,) int64 array
         Region labels (not renumbered; see :func:`number_by_area`).
     """
-    labels, n = _dense(labels)
+    labels, n = dense_ids(labels)
     region_area = np.bincount(labels, weights=areas, minlength=n)
     neighbours = _region_boundaries(labels, graph, edge_lengths, n)
     parent = np.arange(n)
@@ -255,31 +255,12 @@ def absorb_fragments(labels: np.ndarray, mesh: Mesh, graph: DualGraph, min_regio
 
 def number_by_area(labels: np.ndarray, areas: np.ndarray) -> np.ndarray:
     """Renumber labels ``0..r-1`` by decreasing total area (ties: lower old label first)."""
-    dense, n = _dense(labels)
+    dense, n = dense_ids(labels)
     region_area = np.bincount(dense, weights=areas, minlength=n)
     order = np.lexsort((np.arange(n), -region_area))
     rank = np.empty(n, dtype=np.int64)
     rank[order] = np.arange(n)
     return rank[dense]
-
-
-def _dense(labels: np.ndarray) -> tuple[np.ndarray, int]:
-    """Labels renumbered ``0..n-1`` in increasing order of value (``np.unique``'s inverse), and n.
-
-    Non-negative labels below a few times their count (the usual case: region or factor ids)
-    are renumbered by counting, without sorting.
-    """
-    labels = np.asarray(labels)
-    if len(labels) == 0:
-        return np.zeros(0, dtype=np.int64), 0
-    low, high = int(labels.min()), int(labels.max())
-    if low >= 0 and high < 4 * len(labels) + 64:
-        present = np.zeros(high + 1, dtype=bool)
-        present[labels] = True
-        new_id = np.cumsum(present, dtype=np.int64) - 1
-        return new_id[labels], int(new_id[-1]) + 1
-    uniques, dense = np.unique(labels, return_inverse=True)
-    return dense.ravel().astype(np.int64), len(uniques)
 
 
 #: :func:`snap_to_creases`: a mesh is made of crease-bounded patches when its largest patch holds
@@ -336,7 +317,7 @@ def snap_to_creases(labels: np.ndarray, mesh: Mesh, graph: DualGraph, reach: flo
     area = mesh.face_areas
     if n_patches < 2 or np.bincount(patch, weights=area).max() > MAX_PATCH_FRACTION * area.sum():
         return labels
-    dense, n_labels = _dense(labels)
+    dense, n_labels = dense_ids(labels)
     votes = sp.coo_matrix((area, (patch, dense)), shape=(n_patches, n_labels)).toarray()
     majority = np.argmax(votes, axis=1)[patch]
     far = _distance_from_creases(mesh, graph, smooth, reach) > reach

@@ -25,10 +25,14 @@ SAFE_SCALE_EXPONENT = 64
 #: Faces per block of the per-face computations that would make large temporaries (:func:`blocks`).
 BLOCK_FACES = 1 << 16
 
-#: Peak memory per face of segmenting a large mesh at the default (multiresolution) settings,
-#: measured for loading, decimation, the dual graph and the k-d tree; the default face limit
-#: (``--max-faces``) is the memory budget divided by this, about 5.4 million faces for 4 GiB.
-BYTES_PER_FACE = 800
+#: Peak memory per face of segmenting a large mesh at the default (multiresolution) settings; the
+#: default face limit (``--max-faces``) is the memory budget divided by this, about 11.3 million
+#: faces for 4 GiB. Measured as the peak RSS of whole ``segment -k 8`` runs (binary PLY in, PLY
+#: out) over their face counts: 517 B at 1.1M faces (575 MB), 372 B at 4.4M (1.65 GB), 322 B at
+#: 10.65M (3.42 GB), i.e. about 380 MB plus 286 B a face; the figure at 4.4M, rounded up, keeps
+#: every budget from 1.7 GB up (limits from 4.4M faces) within itself. Below that the fixed part
+#: (interpreter, libraries, the proxy's dense matrices) weighs more and the limit is looser.
+BYTES_PER_FACE = 380
 
 
 @dataclass(frozen=True, eq=False)
@@ -60,33 +64,32 @@ class Mesh:
         return len(self.faces)
 
     @cached_property
-    def _geometry(self) -> tuple[np.ndarray, np.ndarray]:
-        """``(cross, centroids)``: (m, 3) float64 ``(b - a) x (c - a)`` (twice the area vector) and
-        ``(a + b + c) / 3`` of each triangle ``(a, b, c)``."""
-        return face_geometry(self.vertices, self.faces)
-
-    @cached_property
-    def face_areas(self) -> np.ndarray:
-        """(m,) float64 triangle areas (length unit squared)."""
-        cross, areas = self._geometry[0], np.empty(self.n_faces)
+    def _geometry(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(centroids, areas, normals)`` of the triangles from :func:`face_geometry`; the normals
+        overwrite the cross products a block at a time, so no (m, 3) array is kept for them."""
+        cross, centroids = face_geometry(self.vertices, self.faces)
+        areas = np.empty(self.n_faces)
         for block in blocks(self.n_faces):
             areas[block] = 0.5 * np.linalg.norm(cross[block], axis=1)
-        return areas
+            norm = 2.0 * areas[block]
+            safe = np.where(norm > 0, norm, 1.0)
+            cross[block] = np.where(norm[:, None] > 0, cross[block] / safe[:, None], 0.0)
+        return centroids, areas, cross
 
-    @cached_property
+    @property
+    def face_areas(self) -> np.ndarray:
+        """(m,) float64 triangle areas (length unit squared)."""
+        return self._geometry[1]
+
+    @property
     def face_normals(self) -> np.ndarray:
         """(m, 3) float64 unit normals; zero for degenerate (zero-area) triangles."""
-        cross, normals = self._geometry[0], np.empty((self.n_faces, 3))
-        for block in blocks(self.n_faces):
-            norm = 2.0 * self.face_areas[block]
-            safe = np.where(norm > 0, norm, 1.0)
-            normals[block] = np.where(norm[:, None] > 0, cross[block] / safe[:, None], 0.0)
-        return normals
+        return self._geometry[2]
 
     @property
     def face_centroids(self) -> np.ndarray:
         """(m, 3) float64 triangle centroids."""
-        return self._geometry[1]
+        return self._geometry[0]
 
     @property
     def normalized(self) -> Mesh:
@@ -372,3 +375,22 @@ def face_limit(max_memory: int | str, max_faces: int | None = None) -> int:
         ``max_memory`` is not a memory size.
     """
     return max_faces if max_faces is not None else default_max_faces(parse_bytes(max_memory))
+
+
+def dense_ids(labels: np.ndarray) -> tuple[np.ndarray, int]:
+    """Labels renumbered ``0..n-1`` in increasing order of value (``np.unique``'s inverse), and n.
+
+    Non-negative labels below a few times their count (the usual case: region or factor ids)
+    are renumbered by counting, without sorting.
+    """
+    labels = np.asarray(labels)
+    if len(labels) == 0:
+        return np.zeros(0, dtype=np.int64), 0
+    low, high = int(labels.min()), int(labels.max())
+    if low >= 0 and high < 4 * len(labels) + 64:
+        present = np.zeros(high + 1, dtype=bool)
+        present[labels] = True
+        new_id = np.cumsum(present, dtype=np.int64) - 1
+        return new_id[labels], int(new_id[-1]) + 1
+    uniques, dense = np.unique(labels, return_inverse=True)
+    return dense.ravel().astype(np.int64), len(uniques)

@@ -17,7 +17,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from .affinity import AffinityProblem
-from .decimate import decimate
+from .decimate import decimate_parts
 from .factorize import best_factorization, resolve_k
 from .graph import DualGraph
 from .labels import absorb_fragments, argmax_labels, finalize_labels, snap_to_creases
@@ -83,12 +83,15 @@ def build_proxy(mesh: Mesh, graph: DualGraph, target_faces: int, min_region_frac
     order = np.argsort(component, kind="stable")
     starts = np.r_[0, np.cumsum(np.bincount(component, minlength=n_components))]
     budget = target_faces * area / area[kept].sum()
+    targets = np.where(kept, np.maximum(MIN_COMPONENT_FACES, budget.astype(np.int64)), 0)
+    pieces = decimate_parts(mesh.vertices, mesh.welded_faces, component, targets)
 
     vertices, faces, nearest = [], [], np.empty(mesh.n_faces, dtype=np.int64)
     n_vertices = n_faces = 0
-    for c in np.flatnonzero(kept):
+    for c, (V, F) in zip(np.flatnonzero(kept), pieces):
         members = order[starts[c]:starts[c + 1]]
-        V, F = decimate(mesh.vertices, mesh.welded_faces[members], max(MIN_COMPONENT_FACES, int(budget[c])))
+        if len(members) and members[-1] - members[0] == len(members) - 1:
+            members = slice(members[0], members[-1] + 1)  # contiguous: views instead of copies
         nearest[members] = n_faces + _nearest(cKDTree(V[F].mean(axis=1)), mesh.face_centroids[members])
         vertices.append(V)
         faces.append(F + n_vertices)

@@ -75,6 +75,7 @@ __all__ = [
     "DEFAULT_RHO",
     "SOLVERS",
     "INITS",
+    "SVDS",
     "MEMBERSHIP_EPS",
 ]
 
@@ -85,12 +86,19 @@ MEMBERSHIP_EPS: float = 1e-6
 
 SOLVERS = ("hals", "anls")
 INITS = ("nndsvd", "random", "kmeans")
+#: Truncated SVDs of NNDSVD: ARPACK (converged singular vectors), or a randomized range finder
+#: (Halko, Martinsson & Tropp 2011: a few block products instead of ~4k + 30 single-vector ones).
+SVDS = ("arpack", "randomized")
+# Randomized SVD: columns beyond k in the sketch, and power iterations.
+_RSVD_OVERSAMPLE = 10
+_RSVD_POWER_ITER = 2
 # HALS inner sweeps per product ("accelerated HALS"): at most this many ...
 _HALS_MAX_INNER = 10
 # ... and stop once ||dX||^2 of a sweep <= _HALS_INNER_EPS * ||dX||^2 of the first.
 _HALS_INNER_EPS = 1e-2
-# Elements of A (as float64) per block in the one-off validation / norm pass.
-_BLOCK_ELEMS = 1 << 22
+# Elements of A (as float64) per block in the one-off validation / norm pass: 512 KiB, so that a
+# block stays in L2 cache through its four reductions (whole rows per block: same sums at any size).
+_BLOCK_ELEMS = 1 << 16
 
 
 @dataclass(frozen=True)
@@ -504,14 +512,18 @@ def _hals_rows(X: np.ndarray, B: np.ndarray, C: np.ndarray) -> None:
     floor = max(1e-12 * float(diag.mean()), 1e-300)
     den = np.maximum(diag, floor)
     first = None
+    old, num = np.empty(X.shape[1]), np.empty(X.shape[1])  # reused by every row update
     for _ in range(_HALS_MAX_INNER):
         delta = 0.0
         for r in range(k):
-            old = X[r].copy()
-            num = B[r] - C[r] @ X + diag[r] * old
-            new = np.maximum(num / den[r], 0.0)
-            X[r] = new
-            old -= new
+            row = X[r]
+            old[:] = row
+            np.matmul(C[r], X, out=num)
+            np.subtract(B[r], num, out=num)
+            num += diag[r] * old
+            num /= den[r]
+            np.maximum(num, 0.0, out=row)
+            old -= row
             delta += float(old @ old)
         if first is None:
             first = delta
@@ -533,12 +545,11 @@ def _anls_rows(X: np.ndarray, B: np.ndarray, C: np.ndarray) -> None:
 
 
 def _objective_from_terms(
-    normS2: float, WtS: np.ndarray, Wt: np.ndarray, H: np.ndarray, lam: float, mu: float
+    normS2: float, WtS: np.ndarray, WtW: np.ndarray, HHt: np.ndarray, H: np.ndarray, lam: float, mu: float
 ) -> float:
-    """``f`` from ``||S||^2``, ``W^T S`` (for the current ``W``), ``W^T`` and ``H``."""
+    """``f`` from ``||S||^2``, ``W^T S`` (for the current ``W``), the Gram matrices ``W^T W`` and
+    ``H H^T`` (k, k) the solver also needs for its updates, and ``H``."""
     cross = float(np.einsum("ij,ij->", WtS, H))
-    WtW = Wt @ Wt.T
-    HHt = H @ H.T
     fit = normS2 - 2.0 * cross + float(np.einsum("ij,ij->", WtW, HHt))
     fit = max(fit, 0.0)
     l1 = np.abs(H).sum(axis=0)
@@ -589,7 +600,7 @@ def objective(
     op = _ImplicitS(A, rs, bool(symmetric))
     normS2, _ = _scan(A, rs)
     Wt = np.ascontiguousarray(W.T)
-    return _objective_from_terms(normS2, op.Wt_S(Wt), Wt, H, lam, mu)
+    return _objective_from_terms(normS2, op.Wt_S(Wt), Wt @ Wt.T, H @ H.T, H, lam, mu)
 
 
 # --------------------------------------------------------------------------
@@ -650,12 +661,32 @@ def _init_kmeans(op: _ImplicitS, k: int, mean_S: float, rng, n_iter: int = 10) -
     return W, H
 
 
-def _init_nndsvd(op: _ImplicitS, k: int, mean_S: float, rng) -> tuple[np.ndarray, np.ndarray]:
+def _randomized_svd(op: _ImplicitS, k: int, rng) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Top-``k`` singular triplets of ``S`` from a randomized range finder with power iterations.
+
+    Returns ``U (n, k)``, ``s (k,)`` (descending) and ``Vt (k, m)``, from ``2 + 2 *
+    _RSVD_POWER_ITER`` products of ``S`` or ``S^T`` with ``k + _RSVD_OVERSAMPLE`` columns.
+    """
+    width = min(k + _RSVD_OVERSAMPLE, op.n, op.m)
+    Y = op.matmat(rng.standard_normal((op.m, width)))  # (n, width)
+    # No QR between the products, only column scaling (the span is what counts): with two power
+    # iterations the k-th direction is damped by (s_k / s_1)^5 only (1e-3 to 1e-2 on mesh
+    # affinities), far above float32 rounding, and each small QR is a round of BLAS threads that
+    # costs more than a product on a busy machine.
+    for _ in range(_RSVD_POWER_ITER):
+        Y = op.matmat(op.rmatmat(Y))
+        Y /= np.maximum(np.linalg.norm(Y, axis=0), np.finfo(float).tiny)
+    Q = np.linalg.qr(Y)[0]
+    Ub, s, Vt = np.linalg.svd(op.rmatmat(Q).T, full_matrices=False)  # of Q^T S (width, m)
+    return (Q @ Ub)[:, :k], s[:k], Vt[:k]
+
+
+def _init_nndsvd(op: _ImplicitS, k: int, mean_S: float, rng, svd: str = "arpack") -> tuple[np.ndarray, np.ndarray]:
     """NNDSVD (Boutsidis & Gallopoulos 2008), zeros filled with ``mean(S)``.
 
     The fill is the ``'nndsvda'`` variant of scikit-learn: every exact zero of
     ``W`` and ``H`` is replaced by the mean entry of ``S`` (so that HALS/ANLS
-    start from a strictly positive point).
+    start from a strictly positive point). ``svd`` is one of :data:`SVDS`.
     """
     n, m = op.n, op.m
     p = min(n, m)
@@ -663,6 +694,8 @@ def _init_nndsvd(op: _ImplicitS, k: int, mean_S: float, rng) -> tuple[np.ndarray
         # thin matrix: a dense SVD is cheap (p x max(n, m) doubles)
         U, s, Vt = np.linalg.svd(op.dense(), full_matrices=False)
         U, s, Vt = U[:, :k], s[:k], Vt[:k]
+    elif svd == "randomized":
+        U, s, Vt = _randomized_svd(op, k, rng)
     else:
         v0 = rng.uniform(-1.0, 1.0, size=p)
         U, s, Vt = svds(op.operator(), k=k, v0=v0, tol=1e-5, solver="arpack")
@@ -710,6 +743,7 @@ def sparse_nmf(
     mu: float | None = None,
     solver: Literal["hals", "anls"] = "hals",
     init: Literal["nndsvd", "random", "kmeans"] | tuple[np.ndarray, np.ndarray] = "nndsvd",
+    svd: Literal["arpack", "randomized"] = "arpack",
     max_iter: int = 200,
     tol: float = 1e-3,
     seed: int | None = 0,
@@ -752,6 +786,10 @@ def sparse_nmf(
         (``H`` = centroids, ``W`` = assignments).
         A tuple gives explicit starting factors of shapes (n, k) and (k, m)
         (warm starts); they are copied.
+    svd : {"arpack", "randomized"}
+        The truncated SVD of ``"nndsvd"``: ARPACK, or a randomized range finder
+        (about 6 block products instead of ~4k + 30 single-vector ones; an
+        approximate start, so the iterates differ from ARPACK's).
     max_iter : int
         Maximum number of outer iterations (``>= 0``).
     tol : float
@@ -779,6 +817,7 @@ def sparse_nmf(
     if k > min(n, m):
         raise ParameterError(f"k must be <= min(n, m) = {min(n, m)}, got {k}")
     check_choice("solver", solver, SOLVERS)
+    check_choice("svd", svd, SVDS)
     lam = None if sparsity is None else check_non_negative("sparsity", sparsity)
     mu_ = None if mu is None else check_non_negative("mu", mu)
     max_iter = check_integer("max_iter", max_iter, 0)
@@ -823,7 +862,7 @@ def sparse_nmf(
         W, H = _init_kmeans(op, k, mean_S, rng)
     else:
         try:
-            W, H = _init_nndsvd(op, k, mean_S, rng)
+            W, H = _init_nndsvd(op, k, mean_S, rng, svd)
         except Exception as exc:  # ARPACK failure: fall back, don't die
             warnings.warn(f"NNDSVD failed ({exc!r}); using random init", RuntimeWarning,
                           stacklevel=2)
@@ -836,7 +875,8 @@ def sparse_nmf(
     eye = np.eye(k)
 
     WtS = op.Wt_S(Wt)
-    obj = [_objective_from_terms(normS2, WtS, Wt, H, lam, mu_)]
+    WtW, HHt = Wt @ Wt.T, H @ H.T
+    obj = [_objective_from_terms(normS2, WtS, WtW, HHt, H, lam, mu_)]
     converged = False
     it = 0
     for it in range(1, max_iter + 1):
@@ -844,12 +884,14 @@ def sparse_nmf(
         # factor (w_r = 0, h_r = 0), a stationary point that alternating exact solves never leave.
         update = _hals_rows if it == 1 else exact
         # W-step: min_W 1/2||S - WH||^2 + mu/2||W||^2   <=>  rows of W^T
-        SHt_T = op.S_Ht(H).T  # (k, n)
-        update(Wt, SHt_T, H @ H.T + mu_ * eye)
+        SHt_T = np.ascontiguousarray(op.S_Ht(H).T)  # (k, n): contiguous rows for the row sweeps
+        update(Wt, SHt_T, HHt + mu_ * eye)
         # H-step: min_H 1/2||S - WH||^2 + lam/2 sum_j (1^T h_j)^2
         WtS = op.Wt_S(Wt)  # (k, m) for the new W: reused by the objective
-        update(H, WtS, Wt @ Wt.T + lam * ones)
-        f = _objective_from_terms(normS2, WtS, Wt, H, lam, mu_)
+        WtW = Wt @ Wt.T
+        update(H, WtS, WtW + lam * ones)
+        HHt = H @ H.T  # the objective's, and the next W-step's
+        f = _objective_from_terms(normS2, WtS, WtW, HHt, H, lam, mu_)
         f_prev = obj[-1]
         obj.append(f)
         if on_iteration is not None:

@@ -126,7 +126,7 @@ class Params:
                            "factors)", 1)
     max_iter: int | None = _integer(None, "most NMF iterations (default the solver's)", 1)
     tol: float | None = _number(None, "relative NMF objective decrease that stops the iterations (default "
-                                "the solver's)")
+                                "the solver's, 1e-3; 3e-3 for the multires proxy)")
     random_state: int = _integer(0, "seed of every random choice; equal seeds give equal labels", 0, MAX_SEED,
                                  flag="--seed")
     split_regions: bool = _switch(True, "split labels into connected regions")

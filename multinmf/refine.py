@@ -109,14 +109,45 @@ def solve_patch(patch: PatchProblem) -> np.ndarray:
 def boundary_band(mesh: Mesh, graph: DualGraph, labels: np.ndarray, width: float) -> np.ndarray:
     """Faces within ``width`` (centroid-path length) of a face on a label boundary.
 
+    The paths run over the faces in the grid cells (``width`` wide) next to a boundary face's
+    cell: a path no longer than ``width`` cannot leave them, so the band is exact without a
+    graph over the whole mesh.
+
     Returns
     -------
     (m,) bool array
     """
     i, j = graph.pairs.T
+    cut = labels[i] != labels[j]
+    seeds = np.unique(np.r_[i[cut], j[cut]])
+    band = np.zeros(mesh.n_faces, dtype=bool)
+    if len(seeds) == 0:
+        return band
     c = mesh.face_centroids
-    steps = np.maximum(np.linalg.norm(c[i] - c[j], axis=1), 1e-12 * width)
-    return _near_cuts(graph.adjacency(steps), graph.pairs, labels, width)
+    near = _beside_cells(c, seeds, width)
+    nodes = np.flatnonzero(near)
+    local = np.full(mesh.n_faces, -1, dtype=np.int64)
+    local[nodes] = np.arange(len(nodes))
+    inside = near[i] & near[j]
+    a, b = i[inside], j[inside]
+    steps = np.maximum(np.linalg.norm(c[a] - c[b], axis=1), 1e-12 * width)
+    n = len(nodes)
+    step_graph = sp.csr_matrix((steps, (local[a], local[b])), shape=(n, n))
+    distance = dijkstra(step_graph, directed=False, indices=local[seeds], min_only=True, limit=width)
+    band[nodes] = np.isfinite(distance)
+    return band
+
+
+def _beside_cells(points: np.ndarray, seeds: np.ndarray, cell: float) -> np.ndarray:
+    """(n,) bool: the points in the grid cells (``cell`` wide) next to or at a seed point's cell."""
+    corner = np.floor(points / cell).astype(np.int64)
+    corner -= corner.min(axis=0) - 1  # a margin of one cell, so that neighbours never wrap around
+    span = corner.max(axis=0) + 2
+    key = (corner[:, 0] * span[1] + corner[:, 1]) * span[2] + corner[:, 2]
+    steps = np.array([-1, 0, 1])
+    offset = ((steps[:, None, None] * span[1] + steps[None, :, None]) * span[2] + steps[None, None, :]).ravel()
+    beside = np.unique((np.unique(key[seeds])[:, None] + offset).ravel())
+    return np.isin(key, beside)
 
 
 def _near_cuts(steps: sp.csr_matrix, pairs: np.ndarray, labels: np.ndarray, width: float) -> np.ndarray:
@@ -277,8 +308,9 @@ def _cell_groups(centroids: np.ndarray, pairs: np.ndarray, free: np.ndarray, lab
 def _group_cut(unary, pairs, weights, labels, free, group, n_groups, map_patches) -> np.ndarray:
     """Labels from the cut of the grouped problem (free groups start from their majority label)."""
     coarse_unary, coarse_pairs, coarse_weights = coarsen_potts(unary, pairs, weights, group, n_groups)
-    votes = sp.csr_matrix((np.ones(len(group)), (group, labels)), shape=(n_groups, unary.shape[1]))
-    start = np.asarray(votes.argmax(axis=1)).ravel()
+    n_labels = unary.shape[1]
+    votes = np.bincount(group * n_labels + labels, minlength=n_groups * n_labels).reshape(n_groups, n_labels)
+    start = np.argmax(votes, axis=1)
     fixed = np.zeros(n_groups, dtype=bool)
     fixed[group[~free]] = True
     result = alpha_expansion_by_parts(coarse_unary, coarse_pairs, coarse_weights, start, fixed,

@@ -9,7 +9,8 @@ from multinmf import datasets
 from multinmf.affinity import ADAPTIVE, prepare_affinities, prepare_affinity
 from multinmf.errors import MemoryBudgetError, ParameterError
 from multinmf.formats import as_mesh
-from multinmf.graph import dual_graph, full_distance_bytes
+from multinmf.distances import full_distance_bytes
+from multinmf.graph import dual_graph
 from multinmf.labels import cut_concavity
 from multinmf.mesh import from_arrays
 from multinmf import segment

@@ -101,6 +101,17 @@ def test_module_entry_point_reports_errors_without_traceback(tmp_path):
     assert not (tmp_path / "o.ply").exists()
 
 
+def test_the_program_freezes_its_objects_so_that_the_exit_skips_tracing_them(monkeypatch, capsys):
+    import gc
+
+    assert main(["--version"]) == 0 and gc.get_freeze_count() == 0, "a call with arguments freezes nothing"
+    monkeypatch.setattr(sys, "argv", ["multinmf", "--version"])
+    try:
+        assert main() == 0 and gc.get_freeze_count() > 0
+    finally:
+        gc.unfreeze()
+
+
 def test_mixed_triangles_and_quads_get_one_label_per_file_face(tmp_path):
     # a 6 x 4 strip: quads on the left half, pairs of triangles on the right
     xs, ys = np.meshgrid(np.arange(7.0), np.arange(5.0), indexing="ij")

@@ -1,13 +1,19 @@
 """Dual graph, local distances, all-pairs distances and affinity on hand-built meshes."""
 
+import os
+import threading
+
 import numpy as np
 import pytest
 import scipy.sparse as sp
-from scipy.sparse.csgraph import dijkstra
+from scipy.sparse.csgraph import dijkstra, shortest_path
 
+from multinmf import affinity as affinity_module
+from multinmf import distances as distances_module
 from multinmf.affinity import (SIGMA_FRACTION, affinity_inplace, degrees, mean_finite_distance, prepare_affinity,
                                weight_by_area)
-from multinmf.graph import dual_graph, geodesic_distances, local_distances
+from multinmf.distances import PARALLEL_MIN_FACES, distance_workers, geodesic_distances, independent_faces
+from multinmf.graph import dual_graph, local_distances
 from multinmf.mesh import from_arrays
 
 from conftest import grid, tetrahedron
@@ -102,6 +108,80 @@ def test_all_pairs_distances_match_scipy_in_any_block_size():
         np.testing.assert_allclose(got, expected, rtol=1e-6)
 
 
+def _grid_and_tetrahedron():
+    """A 20 x 15 grid (600 faces) and a tetrahedron apart: two components, with their local distances."""
+    V, F = grid(20, 15)
+    T, TF = tetrahedron(offset=30.0)
+    mesh = from_arrays(np.vstack([V, T]), np.vstack([F, TF + len(V)]))
+    graph = dual_graph(mesh)
+    return graph, local_distances(mesh, graph, delta=0.5)
+
+
+@pytest.mark.parametrize("workers", [2, 3])
+def test_rows_shared_among_processes_equal_one_process_and_floyd_warshall(workers):
+    graph, w = _grid_and_tetrahedron()
+    reference = shortest_path(graph.adjacency(w).toarray(), method="FW", directed=False)
+    alone = geodesic_distances(graph, w, workers=1)
+    rows = []
+    shared = geodesic_distances(graph, w, workers=workers, block_bytes=8 * graph.n_faces * 50, progress=rows.append)
+    assert shared.dtype == np.float32 and shared.shape == (graph.n_faces, graph.n_faces)
+    assert np.array_equal(shared, alone), "the processes compute every row as one process does"
+    assert sum(rows) == graph.n_faces
+    assert np.array_equal(np.isinf(shared), np.isinf(reference)) and np.isinf(shared[0, -1])
+    finite = np.isfinite(reference)
+    np.testing.assert_allclose(shared[finite], reference[finite], rtol=1e-6)
+
+
+@pytest.mark.parametrize("failure", [("_child_rows", lambda *args: os._exit(3)),  # the process dies
+                                     ("_start_child", lambda *args: None)])  # no process to be had
+def test_rows_of_a_process_that_failed_are_computed_by_the_caller(monkeypatch, failure):
+    graph, w = _grid_and_tetrahedron()
+    monkeypatch.setattr(distances_module, *failure)
+    rows = []
+    got = geodesic_distances(graph, w, workers=2, progress=rows.append)
+    assert np.array_equal(got, geodesic_distances(graph, w, workers=1)) and sum(rows) == graph.n_faces
+
+
+def test_an_independent_set_is_maximal_and_leaves_lone_faces_out():
+    graph, _ = _grid_and_tetrahedron()
+    lone = from_arrays(np.vstack([grid(2, 2)[0], [[9, 9, 0], [10, 9, 0], [9, 10, 0]]]),
+                       np.vstack([grid(2, 2)[1], [[9, 10, 11]]]))
+    for g in (graph, dual_graph(lone)):
+        chosen = independent_faces(g)
+        i, j = g.pairs.T
+        assert not (chosen[i] & chosen[j]).any(), "no two chosen faces are neighbours"
+        neighbours = np.bincount(g.pairs.ravel(), minlength=g.n_faces)
+        touched = np.bincount(np.r_[i[chosen[j]], j[chosen[i]]], minlength=g.n_faces) > 0
+        assert np.all(chosen | touched | (neighbours == 0)), "every other face with a neighbour touches one"
+        assert not chosen[neighbours == 0].any()
+    assert 0.3 < independent_faces(graph).mean() < 0.5
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+def test_rows_from_the_neighbours_rows_equal_dijkstra_up_to_float32_rounding(workers):
+    graph, w = _grid_and_tetrahedron()
+    exact = geodesic_distances(graph, w, workers=1)
+    rows = []
+    got = geodesic_distances(graph, w, workers=workers, exact=False, progress=rows.append)
+    assert got.dtype == np.float32 and sum(rows) == graph.n_faces
+    assert np.array_equal(np.isinf(got), np.isinf(exact)) and np.all(np.diag(got) == 0)
+    finite = np.isfinite(exact)
+    np.testing.assert_allclose(got[finite], exact[finite], rtol=3e-7)
+    chosen = independent_faces(graph)
+    assert np.array_equal(got[~chosen], exact[~chosen]), "the rows outside the set are Dijkstra's"
+
+
+def test_distances_use_one_process_on_small_graphs_and_off_the_main_thread():
+    assert distance_workers(PARALLEL_MIN_FACES - 1) == 1
+    if len(os.sched_getaffinity(0)) > 1:
+        assert distance_workers(3000) > 1
+    seen = []
+    thread = threading.Thread(target=lambda: seen.append(distance_workers(3000)))
+    thread.start()
+    thread.join()
+    assert seen == [1]
+
+
 def _two_components_distances():
     V1, F1 = tetrahedron()
     V2, F2 = tetrahedron(offset=3.0)
@@ -156,6 +236,22 @@ def test_local_affinity_uses_a_width_per_face():
     expected = np.exp(-np.where(finite, G, 0) ** 2 / (2 * np.outer(sigma, sigma)))
     np.testing.assert_allclose(A[finite], expected[finite], rtol=1e-5)
     assert np.all(np.diag(A) == 1) and np.all(A[:4, 4:] == 0) and np.allclose(A, A.T)
+
+
+@pytest.mark.parametrize("kind", ["reciprocal", "gaussian", "local"])
+def test_affinity_and_degrees_do_not_depend_on_the_block_of_rows(kind, monkeypatch):
+    graph, w = _grid_and_tetrahedron()
+    connected = from_arrays(*grid(20, 15))
+    connected_graph = dual_graph(connected)
+    one_component = geodesic_distances(connected_graph, local_distances(connected, connected_graph))
+    for G in (geodesic_distances(graph, w), one_component):  # 604 and 600 rows: two blocks of 1 MiB
+        finite = np.isfinite(G)
+        assert mean_finite_distance(G) == pytest.approx(G[finite].sum() / (finite.sum() - len(G)), rel=1e-6)
+        small = affinity_inplace(G.copy(), kind)
+        monkeypatch.setattr(affinity_module, "CACHE_BLOCK_BYTES", 1 << 30)  # one block
+        whole = affinity_inplace(G.copy(), kind)
+        monkeypatch.undo()
+        assert np.array_equal(small, whole) and np.array_equal(degrees(small), degrees(whole))
 
 
 def test_unknown_affinity_is_refused():

@@ -316,6 +316,19 @@ def test_hals_and_anls_agree_on_mesh_affinity(name):
 
 
 @pytest.mark.parametrize("name", SHAPES)
+def test_randomized_svd_start_matches_arpack(name):
+    s, P = mesh_problem(name)
+    arpack = mesh_run(name, "hals")
+    randomized = sparse_nmf(P.affinity, s.n_parts, row_scale=P.row_scale, symmetric=True, svd="randomized")
+    assert_monotone(randomized.objective, 1e-6)
+    # the same singular vectors to a few digits: the same start, hence nearly the same run
+    assert randomized.objective[0] == pytest.approx(arpack.objective[0], rel=1e-3)
+    assert randomized.objective[-1] == pytest.approx(arpack.objective[-1], rel=1e-3)
+    lr, la = randomized.memberships.argmax(axis=0), arpack.memberships.argmax(axis=0)
+    assert rand_index(s, lr, la) >= 0.99
+
+
+@pytest.mark.parametrize("name", SHAPES)
 def test_larger_sparsity_gives_sparser_memberships(name):
     factors = (0.0, 1.0, 10.0, 100.0)  # times the default lam
     fractions = []
@@ -505,6 +518,7 @@ INVALID = {
     "max_iter<0": (_SYM, 2, {"max_iter": -1}),
     "max_iter float": (_SYM, 2, {"max_iter": 10.0}),
     "tol<0": (_SYM, 2, {"tol": -1.0}),
+    "bad svd": (_SYM, 2, {"svd": "lanczos"}),
 }
 
 

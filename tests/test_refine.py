@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from scipy.sparse.csgraph import connected_components
+from scipy.sparse.csgraph import connected_components, dijkstra
 
 from multinmf import datasets
 from multinmf.formats import as_mesh
@@ -55,6 +55,18 @@ def test_band_contains_every_boundary_face_and_patches_partition_it(hand, width)
     for p in ids[:: max(1, len(ids) // 10)]:
         members = np.flatnonzero(patch == p)
         assert connected_components(adjacency[members][:, members], directed=False)[0] == 1
+
+
+@pytest.mark.parametrize("width", [0.02, 0.1, 0.5, 5.0])
+def test_band_is_every_face_within_the_width_along_the_faces(hand, width):
+    shape, mesh, graph = hand
+    i, j = graph.pairs.T
+    c = mesh.face_centroids
+    steps = np.maximum(np.linalg.norm(c[i] - c[j], axis=1), 1e-12 * width)
+    seeds = boundary_faces(graph, shape.labels)
+    reference = np.isfinite(dijkstra(graph.adjacency(steps), directed=False, indices=seeds, min_only=True,
+                                     limit=width))
+    assert np.array_equal(boundary_band(mesh, graph, shape.labels, width), reference)
 
 
 def test_band_grows_with_width_and_is_empty_without_boundaries(hand):

@@ -113,8 +113,8 @@ def test_batch_applies_the_face_limit_of_segment(tmp_path):
     mesh = tmp_path / "m.off"
     write_mesh(mesh)  # 300 faces
     # the one rule of segment and batch: --max-faces, else the budget / BYTES_PER_FACE
-    assert face_limit("150MiB") == default_max_faces(parse_bytes("150MiB")) < 200_000
-    assert face_limit("150MiB", 7) == 7
+    assert face_limit("60MiB") == default_max_faces(parse_bytes("60MiB")) < 200_000
+    assert face_limit("60MiB", 7) == 7
     outputs = collect_inputs([mesh])[0].outputs(tmp_path / "o", [3])
     for params, max_faces in (({"max_memory": "100KiB"}, None), ({}, 100)):
         status = segment_task(str(mesh), outputs, [3], params, max_faces)

@@ -283,7 +283,7 @@ BAD_INPUTS = [
                  "header declares .* need at least", id="ply-ascii-header-claims-too-much"),
     pytest.param(_limit_before_parsing, "2000 faces exceed the limit of 1000", id="above-max-faces-from-header"),
     pytest.param(_quads_over_limit, "600 faces make 1200 triangles.*limit of 1000", id="above-max-faces-after-triangulation"),
-    pytest.param(_good("--max-memory", "200KiB"), f"320 faces exceed the limit of {200 * 1024 // BYTES_PER_FACE}",
+    pytest.param(_good("--max-memory", "100KiB"), f"320 faces exceed the limit of {100 * 1024 // BYTES_PER_FACE}",
                  id="above-default-max-faces-from-memory-budget"),
     pytest.param(_good("--max-faces", "100", name="good.obj"), "320 faces exceed the limit of 100", id="obj-above-max-faces"),
     # parameters

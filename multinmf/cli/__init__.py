@@ -13,6 +13,7 @@ code tells which: 130 for SIGINT, 143 (128 + 15) for SIGTERM.
 from __future__ import annotations
 
 import argparse
+import gc
 import os
 import signal
 import sys
@@ -80,7 +81,19 @@ def _sigterm_raises() -> Iterator[None]:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the command line; returns the exit code (0 ok, 1 failure, 2 bad input, 130 Ctrl-C,
-    143 SIGTERM)."""
+    143 SIGTERM).
+
+    Run as the program (``argv`` None: the arguments of ``sys.argv``), it freezes the objects left
+    at the end (:func:`gc.freeze`), so that the interpreter's exit does not trace them all again:
+    with NumPy, SciPy and scikit-learn loaded, those garbage collections took about 0.3 s.
+    """
+    code = _main(argv)
+    if argv is None:
+        gc.freeze()
+    return code
+
+
+def _main(argv: Sequence[str] | None) -> int:
     try:
         args = _parse(argv)
     except SystemExit as exit_:  # argparse has printed --help, --version or a one-line error

@@ -10,6 +10,7 @@ from pathlib import Path
 from typing import Any
 
 from ..errors import MultinmfError, ParameterError
+from ..mesh import BYTES_PER_FACE
 from ..outputs import OutputSet
 from .options import (add_pipeline_options, add_scheduler_arguments, add_up_option, check_page_path,
                       check_picture_path, cluster_security, k_values, pipeline_params, positive_int)
@@ -37,8 +38,8 @@ def add_parser(commands: Any) -> argparse.ArgumentParser:
     seg.add_argument("--threads", type=positive_int, help="cap BLAS threads")
     seg.add_argument("--max-faces", type=positive_int,
                      help="refuse meshes with more faces, checked from the file header before the mesh "
-                          "is read (default: --max-memory / 800 bytes, the peak memory per face measured "
-                          "for load, decimation, dual graph and k-d tree; about 5.4 million faces at 4GiB)")
+                          f"is read (default: --max-memory / {BYTES_PER_FACE} bytes, the peak memory per face "
+                          "measured for whole multires runs; about 11 million faces at 4GiB)")
     add_scheduler_arguments(seg, "multires: solve the refinement's patches on this Dask scheduler "
                                  "(e.g. tcp://host:8786; same labels as the local run)")
     add_pipeline_options(seg)

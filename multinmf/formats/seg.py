@@ -9,13 +9,30 @@ import numpy as np
 
 from ..errors import MultinmfError
 from ..fileio import atomic_open
-from ..mesh import Mesh
+from ..mesh import Mesh, dense_ids
 
 
 def write_seg(path: str | os.PathLike, labels: np.ndarray) -> None:
     """Write one integer label per line (the Princeton benchmark's ``.seg`` format)."""
-    with atomic_open(path) as handle:
-        handle.write("\n".join(map(str, np.asarray(labels, dtype=np.int64).tolist())) + "\n")
+    with atomic_open(path, "wb") as handle:
+        handle.write(seg_bytes(labels))
+
+
+def seg_bytes(labels: np.ndarray) -> bytes:
+    """The text of a ``.seg`` file, built with array operations (10M labels in well under a
+    second; formatting every label in Python took seconds)."""
+    labels = np.asarray(labels, dtype=np.int64).ravel()
+    index, n_values = dense_ids(labels)
+    values = np.empty(n_values, dtype=np.int64)
+    values[index] = labels
+    texts = [f"{value}\n".encode("ascii") for value in values.tolist()]
+    table = np.frombuffer(b"".join(texts), dtype=np.uint8)
+    length = np.array([len(text) for text in texts], dtype=np.int64)
+    text_start = np.cumsum(length) - length
+    line_length = length[index]
+    line_start = np.cumsum(line_length) - line_length
+    source = np.arange(int(line_length.sum())) + np.repeat(text_start[index] - line_start, line_length)
+    return table[source].tobytes()
 
 
 def read_seg(path: str | os.PathLike) -> np.ndarray:
