@@ -26,7 +26,7 @@ to exit), peak memory and the per-stage seconds of the JSON summary; per case: t
 the two ``.seg`` files (agreement, 1 = same partition) and whether they are identical.
 
 Peak memory is the largest sum of the resident sets of the run's whole process tree, sampled every
-50 ms (:func:`common.run_measured`), or the kernel's peak of its largest process if higher. A
+50 ms (:func:`common.run_measured`), or the kernel's peak (VmHWM) of its main process if higher. A
 cgroup's ``memory.peak`` would be exact, but this machine's cgroup v2 hierarchy has no memory
 controller (``/sys/fs/cgroup/unified/cgroup.controllers`` lists ``hugetlb`` only; memory is on the
 v1 hierarchy, owned by the session's runner), so the bench samples.
@@ -457,7 +457,7 @@ def report(results: list[dict], setup: dict) -> str:
              "`multinmf segment MESH -k K -o out.ply --seg out.seg --json out.json --quiet [options]`. "
              "Peak memory: the largest sum of the resident sets (VmRSS) of the run's process tree, "
              "sampled every 50 ms (this machine's cgroup v2 has no memory controller, so no "
-             "`memory.peak`), or the kernel's peak of its largest process if higher; the targets use "
+             "`memory.peak`), or the kernel's peak (VmHWM) of its main process if higher; the targets use "
              "the worst run.", "",
              f"Machine: {platform.platform()}, Python {platform.python_version()}, {os.cpu_count()} CPUs; "
              f"load average (1, 5, 15 min) {' '.join(f'{x:.2f}' for x in load_before)} before, "

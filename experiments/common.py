@@ -378,7 +378,8 @@ class ProcessRun:
     the same figure as ``VmRSS``: anonymous, file-mapped and shared pages) of the process and
     all its descendants, sampled every :data:`SAMPLE_SECONDS`; pages shared by several
     processes of the tree count once per process. ``max_rss`` is the kernel's peak resident set
-    of the largest single process of the tree (``wait4`` rusage, exact but per process).
+    of the main process (``VmHWM``, read with the samples; not ``wait4``'s ``ru_maxrss``, which
+    counts the pages the child shared with this process between its fork and its exec).
     """
 
     returncode: int
@@ -442,11 +443,12 @@ def run_measured(command: Sequence[str], env: dict[str, str] | None = None, cwd:
         start = time.perf_counter()
         child = subprocess.Popen(list(command), env=env, cwd=cwd, stdin=subprocess.DEVNULL,
                                  stdout=subprocess.DEVNULL, stderr=errors, start_new_session=True)
-        done, peak = threading.Event(), [0]
+        done, peak, high_water = threading.Event(), [0], [0]
 
         def sample() -> None:
             while not done.is_set():
                 peak[0] = max(peak[0], tree_rss(child.pid))
+                high_water[0] = max(high_water[0], _high_water(child.pid))
                 done.wait(SAMPLE_SECONDS)
 
         def kill() -> None:
@@ -476,9 +478,19 @@ def run_measured(command: Sequence[str], env: dict[str, str] | None = None, cwd:
         text = errors.read().decode(errors="replace")
     if timer and child.returncode == -signal.SIGKILL and wall >= timeout:
         text += f"\nkilled after the timeout of {timeout:g} s"
-    rss_unit = 1 if sys.platform == "darwin" else 1024  # Linux reports KiB
-    return ProcessRun(child.returncode, wall, usage.ru_utime + usage.ru_stime, peak[0],
-                      usage.ru_maxrss * rss_unit, text)
+    return ProcessRun(child.returncode, wall, usage.ru_utime + usage.ru_stime, peak[0], high_water[0], text)
+
+
+def _high_water(pid: int) -> int:
+    """Peak resident set of process ``pid`` so far (``VmHWM``), in bytes; 0 once it has exited."""
+    try:
+        with open(f"/proc/{pid}/status", "rb") as handle:
+            for line in handle:
+                if line.startswith(b"VmHWM:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    return 0
 
 
 # ---------------------------------------------------------------------------------------------
