@@ -25,8 +25,8 @@ def decimate(vertices: np.ndarray, faces: np.ndarray, target: int) -> tuple[np.n
     times the target is first reduced to about ``_CLUSTER_FACES`` times the target by vertex
     clustering on a grid (:func:`_cluster_vertices`, which merges the short edges inside its cells
     too; an input ``_FINE_CELLS`` times larger still is merged cell by cell on a finer grid before,
-    :func:`_merge_cells`); otherwise edges shorter than ``_WELD_FRACTION`` of the mean edge length are collapsed
-    (degenerate and duplicate triangles dropped). The mesh is then moved and scaled to a fixed box
+    :func:`_merge_cells`); otherwise edges shorter than ``_WELD_FRACTION`` of the mean edge length
+    are collapsed (degenerate and duplicate triangles dropped). The mesh is then moved and scaled to a fixed box
     (``_BOX_EXPONENT``), and decimation runs in up to ``_QEM_PASSES`` passes (each re-initialises
     the normals its flip test compares against), welding again between passes, until the face
     count is within ``_TOLERANCE`` of the target. Shapes no collapse can simplify (repeated
