@@ -117,48 +117,53 @@ def boundary_band(mesh: Mesh, graph: DualGraph, labels: np.ndarray, width: float
     -------
     (m,) bool array
     """
-    i, j = graph.pairs.T
-    cut = labels[i] != labels[j]
-    seeds = np.unique(np.r_[i[cut], j[cut]])
+    seeds = _boundary_faces(graph.pairs, labels)
     band = np.zeros(mesh.n_faces, dtype=bool)
     if len(seeds) == 0:
         return band
     c = mesh.face_centroids
-    near = _beside_cells(c, seeds, width)
+    key, span = _cell_keys(c, width, margin=1)  # a margin of one cell: neighbours never wrap around
+    steps = np.array([-1, 0, 1])
+    offset = ((steps[:, None, None] * span[1] + steps[None, :, None]) * span[2] + steps[None, None, :]).ravel()
+    near = np.isin(key, np.unique((np.unique(key[seeds])[:, None] + offset).ravel()))
     nodes = np.flatnonzero(near)
     local = np.full(mesh.n_faces, -1, dtype=np.int64)
     local[nodes] = np.arange(len(nodes))
-    inside = near[i] & near[j]
-    a, b = i[inside], j[inside]
-    steps = np.maximum(np.linalg.norm(c[a] - c[b], axis=1), 1e-12 * width)
-    n = len(nodes)
-    step_graph = sp.csr_matrix((steps, (local[a], local[b])), shape=(n, n))
-    distance = dijkstra(step_graph, directed=False, indices=local[seeds], min_only=True, limit=width)
-    band[nodes] = np.isfinite(distance)
+    pairs = local[graph.pairs[near[graph.pairs[:, 0]] & near[graph.pairs[:, 1]]]]
+    band[nodes] = _within(_step_graph(c[nodes], pairs, width), local[seeds], width)
     return band
 
 
-def _beside_cells(points: np.ndarray, seeds: np.ndarray, cell: float) -> np.ndarray:
-    """(n,) bool: the points in the grid cells (``cell`` wide) next to or at a seed point's cell."""
+def _cell_keys(points: np.ndarray, cell: float, margin: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """``(key, span)``: one int64 per point naming its grid cell (``cell`` wide), ``margin`` empty
+    cells around the points, and the grid's (3,) extent in cells (keys of neighbouring cells differ
+    by ``(dx * span[1] + dy) * span[2] + dz``)."""
     corner = np.floor(points / cell).astype(np.int64)
-    corner -= corner.min(axis=0) - 1  # a margin of one cell, so that neighbours never wrap around
-    span = corner.max(axis=0) + 2
-    key = (corner[:, 0] * span[1] + corner[:, 1]) * span[2] + corner[:, 2]
-    steps = np.array([-1, 0, 1])
-    offset = ((steps[:, None, None] * span[1] + steps[None, :, None]) * span[2] + steps[None, None, :]).ravel()
-    beside = np.unique((np.unique(key[seeds])[:, None] + offset).ravel())
-    return np.isin(key, beside)
+    corner -= corner.min(axis=0) - margin
+    span = corner.max(axis=0) + 1 + margin
+    return (corner[:, 0] * span[1] + corner[:, 1]) * span[2] + corner[:, 2], span
 
 
-def _near_cuts(steps: sp.csr_matrix, pairs: np.ndarray, labels: np.ndarray, width: float) -> np.ndarray:
-    """Nodes within ``width`` along ``steps`` (a weighted adjacency) of a pair with two labels."""
+def _boundary_faces(pairs: np.ndarray, labels: np.ndarray) -> np.ndarray:
+    """Sorted ids of the faces of the ``pairs`` with two labels."""
     i, j = pairs.T
     cut = labels[i] != labels[j]
-    seeds = np.unique(np.r_[i[cut], j[cut]])
+    return np.unique(np.r_[i[cut], j[cut]])
+
+
+def _step_graph(centroids: np.ndarray, pairs: np.ndarray, length: float) -> sp.csr_matrix:
+    """Adjacency over ``pairs`` weighted by centroid distance (floored at ``1e-12 * length``, as
+    scipy drops zero weights)."""
+    steps = np.maximum(np.linalg.norm(centroids[pairs[:, 0]] - centroids[pairs[:, 1]], axis=1), 1e-12 * length)
+    n = len(centroids)
+    return sp.csr_matrix((steps, (pairs[:, 0], pairs[:, 1])), shape=(n, n))
+
+
+def _within(step_graph: sp.csr_matrix, seeds: np.ndarray, width: float) -> np.ndarray:
+    """Nodes within ``width`` along ``step_graph`` of a seed."""
     if len(seeds) == 0:
-        return np.zeros(len(labels), dtype=bool)
-    distance = dijkstra(steps, directed=False, indices=seeds, min_only=True, limit=width)
-    return np.isfinite(distance)
+        return np.zeros(step_graph.shape[0], dtype=bool)
+    return np.isfinite(dijkstra(step_graph, directed=False, indices=seeds, min_only=True, limit=width))
 
 
 def band_patches(mesh: Mesh, graph: DualGraph, band: np.ndarray, cell: float) -> np.ndarray:
@@ -169,8 +174,7 @@ def band_patches(mesh: Mesh, graph: DualGraph, band: np.ndarray, cell: float) ->
     (m,) int64 array
         Patch id of every band face, -1 elsewhere.
     """
-    c = mesh.face_centroids
-    cells = np.unique(np.floor(c / cell).astype(np.int64), axis=0, return_inverse=True)[1].ravel()
+    cells = _cell_keys(mesh.face_centroids, cell)[0]
     i, j = graph.pairs.T
     keep = band[i] & band[j] & (cells[i] == cells[j])
     adjacency = graph.adjacency(keep.astype(np.float64))
@@ -269,13 +273,11 @@ def smooth_boundaries(mesh: Mesh, graph: DualGraph, labels: np.ndarray, membersh
 
 def _coarse_levels(centroids, pairs, weights, joinable, unary, labels, free, cells, map_patches):
     """Labels after the cuts of the grouped levels, and the nodes the next level leaves free."""
-    n = len(centroids)
-    steps = np.linalg.norm(centroids[pairs[:, 0]] - centroids[pairs[:, 1]], axis=1)
-    step_graph = sp.csr_matrix((np.maximum(steps, 1e-12 * cells[-1]), (pairs[:, 0], pairs[:, 1])), shape=(n, n))
+    step_graph = _step_graph(centroids, pairs, cells[-1])
     for cell in cells:
         n_groups, group = _cell_groups(centroids, pairs[joinable], free, labels, cell)
         labels = _group_cut(unary, pairs, weights, labels, free, group, n_groups, map_patches)
-        free = free & _near_cuts(step_graph, pairs, labels, LEVEL_BAND_CELLS * cell)
+        free = free & _within(step_graph, _boundary_faces(pairs, labels), LEVEL_BAND_CELLS * cell)
     return labels, free
 
 
@@ -294,10 +296,7 @@ def _cell_groups(centroids: np.ndarray, pairs: np.ndarray, free: np.ndarray, lab
                  cell: float) -> tuple[int, np.ndarray]:
     """Connected pieces of the nodes in each grid cell; fixed nodes group only with fixed nodes of
     their label (a group takes one label)."""
-    corner = np.floor(centroids / cell).astype(np.int64)
-    corner -= corner.min(axis=0)
-    span = corner.max(axis=0) + 1
-    key = (corner[:, 0] * span[1] + corner[:, 1]) * span[2] + corner[:, 2]
+    key = _cell_keys(centroids, cell)[0]
     i, j = pairs.T
     joined = (key[i] == key[j]) & (free[i] == free[j]) & (free[i] | (labels[i] == labels[j]))
     n = len(centroids)
