@@ -10,7 +10,8 @@ from pathlib import Path
 from typing import Any
 
 from ..errors import MultinmfError, ParameterError
-from ..mesh import BYTES_PER_FACE
+from ..mesh import BYTES_PER_FACE, default_max_faces
+from ..validation import parse_bytes
 from ..outputs import OutputSet
 from .options import (add_pipeline_options, add_scheduler_arguments, add_up_option, check_page_path,
                       check_picture_path, cluster_security, k_values, pipeline_params, positive_int)
@@ -39,7 +40,8 @@ def add_parser(commands: Any) -> argparse.ArgumentParser:
     seg.add_argument("--max-faces", type=positive_int,
                      help="refuse meshes with more faces, checked from the file header before the mesh "
                           f"is read (default: --max-memory / {BYTES_PER_FACE} bytes, the peak memory per face "
-                          "measured for whole multires runs; about 11 million faces at 4GiB)")
+                          "measured for whole multires runs; about "
+                          f"{default_max_faces(parse_bytes('4GiB')) / 1e6:.1f} million faces at 4GiB)")
     add_scheduler_arguments(seg, "multires: solve the refinement's patches on this Dask scheduler "
                                  "(e.g. tcp://host:8786; same labels as the local run)")
     add_pipeline_options(seg)
