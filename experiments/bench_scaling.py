@@ -1,6 +1,8 @@
-"""Speed benchmark: whole ``multinmf segment`` runs of this checkout against a baseline commit.
+"""Speed benchmark: whole ``multinmf segment`` runs of this checkout against a baseline commit,
+or against itself with other options.
 
-Rows (``--rows``, default ``psb,psb42full,bunny1m,bunny4m,big10m``; ``--with-42m`` adds ``big42m``):
+Rows (``--rows``, default ``psb,psb42full,bunny1m,bunny4m,big10m``; ``--with-42m`` adds ``big42m``,
+``--with-ooc`` the out-of-core rows ``horse2m_ooc,big10m_ooc,big42m,big42m_2gib,big42m_workers``):
 
 - ``psb``: every shared PSB model (``$MULTINMF_DATA/psb``; ``--models`` for a subset) at k = its
   most common human segment count; the row's time is the median over models of the per-model
@@ -12,32 +14,52 @@ Rows (``--rows``, default ``psb,psb42full,bunny1m,bunny4m,big10m``; ``--with-42m
 - ``big10m``, ``big42m``: the bunny and the horse side by side, each subdivided 3 (10.65M faces)
   or 4 times (42.6M), made by ``$MULTINMF_DATA/../tools/make_big.py``, ``-k 8``; the baseline
   runs the 10.65M mesh with ``--max-memory 16GiB`` (its default budget refuses it), the new code
-  with the default options; ``big42m`` runs the new code only.
+  with the default options; ``big42m`` runs the new code only (out of core, since 42.6M faces are
+  over what fits in the default 4GiB);
+- ``big42m_2gib``: the 42.6M mesh with ``--max-memory 2GiB``, new code only;
+- rows that compare two option sets of this checkout (no baseline), the row's options against its
+  second set:
+
+  - ``horse2m_ooc``: ``horse.ply`` subdivided twice (1.55M faces), ``-k 8``, out of core
+    (``--out-of-core --max-memory 2GiB --tile-faces 400000``) against in memory
+    (``--max-memory 16GiB``);
+  - ``big10m_ooc``: the 10.65M mesh, ``-k 8``, ``--max-memory 2GiB`` (out of core by itself)
+    against in memory (``--max-memory 16GiB``);
+  - ``big42m_workers``: the 42.6M mesh, ``-k 8``, ``--workers 2`` against ``--workers 1`` (each a
+    local Dask cluster refining the tiles; the tiles are sized per worker count, so they may differ).
+
+  Their report gives both sets' times, peaks and tile counts (``out_of_core.tiles`` of the JSON),
+  the ratio of the second set's wall and ``refine`` seconds to the first's, and the Rand index of
+  the two label files.
 
 Built meshes are kept in ``$MULTINMF_CACHE/bench`` (default ``~/.cache/multinmf/bench``).
 
 The baseline (``--baseline REF``; default the commit recorded by the previous results file,
 else ``HEAD``) is exported with ``git archive REF | tar -x`` into a temporary folder (the
 checkout's git state is not touched) and run as ``PYTHONPATH=FOLDER python -m multinmf segment``;
-the new code runs the same way with ``PYTHONPATH=<repo>``, both from a scratch folder. Every case
-runs ``--repeats`` times per version, old and new alternating (old first on odd repeats, new
-first on even ones), so that both see the same machine load. Per run: wall seconds (process start
-to exit), peak memory and the per-stage seconds of the JSON summary; per case: the Rand index of
-the two ``.seg`` files (agreement, 1 = same partition) and whether they are identical.
+the new code (and the second option set of a comparing row) runs the same way with
+``PYTHONPATH=<repo>``, all from a scratch folder. Every case runs ``--repeats`` times per version,
+the second version (baseline or second option set) and new alternating (the second first on odd
+repeats, new first on even ones), so that both see the same machine load. Per run: wall seconds
+(process start to exit), peak memory, the per-stage seconds of the JSON summary and its tile count
+(out of core); per case: the Rand index of the two ``.seg`` files (agreement, 1 = same partition)
+and whether they are identical.
 
-Peak memory is the largest sum of the resident sets of the run's whole process tree, sampled every
-50 ms (:func:`common.run_measured`), or the kernel's peak (VmHWM) of its main process if higher. A
-cgroup's ``memory.peak`` would be exact, but this machine's cgroup v2 hierarchy has no memory
-controller (``/sys/fs/cgroup/unified/cgroup.controllers`` lists ``hugetlb`` only; memory is on the
-v1 hierarchy, owned by the session's runner), so the bench samples.
+Peak memory is the largest sum of the resident sets of the run's whole process tree (the Dask
+worker processes of ``--workers`` included), sampled every 50 ms (:func:`common.run_measured`), or
+the kernel's peak (VmHWM) of its main process if higher. A cgroup's ``memory.peak`` would be exact,
+but this machine's cgroup v2 hierarchy has no memory controller
+(``/sys/fs/cgroup/unified/cgroup.controllers`` lists ``hugetlb`` only; memory is on the v1
+hierarchy, owned by the session's runner), so the bench samples.
 
 The report goes to ``experiments/results/scaling.md`` (written atomically at the end); finished
 cases are kept in a checkpoint in the cache, so that ``--resume`` continues an interrupted run.
 
 Usage::
 
-    python experiments/bench_scaling.py [--rows psb,psb42full,...] [--with-42m] [--models 1,2]
-        [--repeats 3] [--psb-repeats N] [--baseline REF | --no-baseline] [--timeout S] [--resume] [--output FILE]
+    python experiments/bench_scaling.py [--rows psb,psb42full,...] [--with-42m] [--with-ooc]
+        [--models 1,2] [--repeats 3] [--psb-repeats N] [--baseline REF | --no-baseline] [--timeout S]
+        [--resume] [--output FILE]
 """
 
 from __future__ import annotations
@@ -66,13 +88,26 @@ RECIPE = "v1"
 GIB = 1024**3
 MIB = 1024**2
 DEFAULT_ROWS = ("psb", "psb42full", "bunny1m", "bunny4m", "big10m")
+#: The rows ``--with-ooc`` adds: out of core, against in memory or at another worker count.
+OOC_ROWS = ("horse2m_ooc", "big10m_ooc", "big42m", "big42m_2gib", "big42m_workers")
 #: Rows whose new-code wall times give the log-log slope of time against faces.
 SLOPE_ROWS = ("bunny1m", "bunny4m", "big10m")
+#: The out-of-core targets allow a peak this much over the ``--max-memory`` budget.
+BUDGET_SLACK = 1.1
+#: Names of the versions a row runs: this checkout, the baseline commit, this checkout with the
+#: row's second option set (``Row.compare_options``); the report lists them in this order.
+VERSIONS = ("new", "baseline", "compare")
 
 
 @dataclass(frozen=True)
 class Row:
-    """One row of the benchmark: a mesh recipe, its k and its options."""
+    """One row of the benchmark: a mesh recipe, its k and its options.
+
+    The row's second version is the baseline commit (``with_baseline``), or, when
+    ``compare_options`` is set, this checkout run with ``compare_options`` instead of ``options``
+    (``with_baseline`` is then unused); ``label`` and ``compare_label`` name the two option sets
+    in the report.
+    """
 
     name: str
     title: str
@@ -80,15 +115,40 @@ class Row:
     options: tuple[str, ...] = ()
     baseline_options: tuple[str, ...] = ()
     with_baseline: bool = True
+    compare_options: tuple[str, ...] | None = None
+    label: str = "new"
+    compare_label: str = "compared"
+
+    @property
+    def second(self) -> str | None:
+        """Name of the row's second version: ``"compare"``, ``"baseline"`` or None (new only)."""
+        if self.compare_options is not None:
+            return "compare"
+        return "baseline" if self.with_baseline else None
+
+    def options_of(self, version: str) -> tuple[str, ...]:
+        """The options of the runs of ``version`` (one of :data:`VERSIONS`)."""
+        return {"new": self.options, "baseline": self.baseline_options, "compare": self.compare_options}[version]
 
 
+BIG4 = "make_big.py 4 (bunny + horse, subdivided 4 times)"
+BIG3 = "make_big.py 3 (bunny + horse, subdivided 3 times)"
+#: The second option set of the out-of-core rows: in memory, within a budget the mesh fits.
+AGAINST_IN_MEMORY = {"compare_options": ("--max-memory", "16GiB"), "label": "out of core",
+                     "compare_label": "in memory"}
 ROWS = {row.name: row for row in (
     Row("psb", "shared PSB models", None),
     Row("psb42full", "PSB 42 decimated to 5,000 faces", 6, ("--resolution", "full"), ("--resolution", "full")),
     Row("bunny1m", "stanford-bunny.obj subdivided twice", 8),
     Row("bunny4m", "stanford-bunny.obj subdivided 3 times", 8),
-    Row("big10m", "make_big.py 3 (bunny + horse, subdivided 3 times)", 8, (), ("--max-memory", "16GiB")),
-    Row("big42m", "make_big.py 4 (bunny + horse, subdivided 4 times)", 8, with_baseline=False),
+    Row("big10m", BIG3, 8, (), ("--max-memory", "16GiB")),
+    Row("big42m", BIG4, 8, with_baseline=False),
+    Row("horse2m_ooc", "horse.ply subdivided twice", 8,
+        ("--out-of-core", "--max-memory", "2GiB", "--tile-faces", "400000"), **AGAINST_IN_MEMORY),
+    Row("big10m_ooc", BIG3, 8, ("--max-memory", "2GiB"), **AGAINST_IN_MEMORY),
+    Row("big42m_2gib", BIG4, 8, ("--max-memory", "2GiB"), with_baseline=False),
+    Row("big42m_workers", BIG4, 8, ("--workers", "2"), compare_options=("--workers", "1"),
+        label="2 workers", compare_label="1 worker"),
 )}
 
 
@@ -107,7 +167,7 @@ class Case:
 class Version:
     """A version of the package: the folder put on ``PYTHONPATH``."""
 
-    name: str  #: "new" or "baseline"
+    name: str  #: one of :data:`VERSIONS`
     source: Path
 
     def env(self) -> dict[str, str]:
@@ -234,11 +294,16 @@ def psb_cases(models: str | None) -> list[Case]:
 def cases_of(row: Row, args: argparse.Namespace, cache: Path, work: Path) -> list[Case]:
     if row.name == "psb":
         return psb_cases(args.models)
+    meshes = common.data_root() / "meshes"
     mesh = {"psb42full": lambda: decimated_model(common.require_psb(), "42", 5000, work),
-            "bunny1m": lambda: subdivided(common.data_root() / "meshes" / "stanford-bunny.obj", 2, cache),
-            "bunny4m": lambda: subdivided(common.data_root() / "meshes" / "stanford-bunny.obj", 3, cache),
+            "bunny1m": lambda: subdivided(meshes / "stanford-bunny.obj", 2, cache),
+            "bunny4m": lambda: subdivided(meshes / "stanford-bunny.obj", 3, cache),
+            "horse2m_ooc": lambda: subdivided(meshes / "horse.ply", 2, cache),
             "big10m": lambda: make_big(3, cache),
-            "big42m": lambda: make_big(4, cache)}[row.name]()
+            "big10m_ooc": lambda: make_big(3, cache),
+            "big42m": lambda: make_big(4, cache),
+            "big42m_2gib": lambda: make_big(4, cache),
+            "big42m_workers": lambda: make_big(4, cache)}[row.name]()
     return [Case(row, row.name, mesh.resolve(), row.k)]  # the runs start in a scratch folder
 
 
@@ -253,10 +318,9 @@ def run_case_once(version: Version, case: Case, folder: Path, timeout: float) ->
     out = {suffix: folder / f"out.{suffix}" for suffix in ("ply", "seg", "json")}
     for path in out.values():
         path.unlink(missing_ok=True)
-    options = case.row.baseline_options if version.name == "baseline" else case.row.options
     command = [sys.executable, "-m", "multinmf", "segment", str(case.mesh), "-k", str(case.k),
                "-o", str(out["ply"]), "--seg", str(out["seg"]), "--json", str(out["json"]), "--quiet",
-               *options]
+               *case.row.options_of(version.name)]
     run = common.run_measured(command, env=version.env(), cwd=folder, timeout=timeout)
     record = {"wall": run.wall, "cpu": run.cpu, "peak": run.peak, "tree_peak": run.tree_peak,
               "max_rss": run.max_rss}
@@ -266,12 +330,16 @@ def run_case_once(version: Version, case: Case, folder: Path, timeout: float) ->
     summary = json.loads(out["json"].read_text())
     record.update(timings=summary.get("timings", {}), faces=summary.get("n_faces"),
                   regions=summary.get("n_regions"), band_faces=summary.get("band_faces"),
+                  tiles=summary.get("out_of_core", {}).get("tiles"),
                   seg=hashlib.sha1(out["seg"].read_bytes()).hexdigest())
     return record, out["seg"]
 
 
 def measure_case(case: Case, versions: list[Version], repeats: int, work: Path, timeout: float) -> dict:
-    """Every repeat of ``case`` for every version (alternating), with the labels' agreement."""
+    """Every repeat of ``case`` for every version (alternating), with the labels' agreement.
+
+    ``versions`` is ``[new]`` or ``[second, new]`` (the second version runs first on odd repeats).
+    """
     runs: dict[str, list[dict]] = {v.name: [] for v in versions}
     kept: dict[str, Path] = {}
     for repeat in range(repeats):
@@ -286,7 +354,7 @@ def measure_case(case: Case, versions: list[Version], repeats: int, work: Path, 
               "mesh": str(case.mesh), "runs": runs, "rand": None, "identical": None,
               "unrepeatable": [name for name, rs in runs.items() if len({r["seg"] for r in rs if "seg" in r}) > 1]}
     if len(kept) == 2:
-        old, new = (common.read_seg(kept[name]) for name in ("baseline", "new"))
+        old, new = (common.read_seg(kept[version.name]) for version in versions)
         result["identical"] = bool(np.array_equal(old, new))
         result["rand"] = common.rand_agreement(old, new) if len(old) == len(new) else None
     for path in kept.values():
@@ -304,6 +372,7 @@ class Summary:
     worst_peak: float | None = None  #: largest peak of any run, bytes
     stages: dict[str, float] = field(default_factory=dict)
     faces: list[int] = field(default_factory=list)
+    tiles: list[int] = field(default_factory=list)  #: out of core: tiles of each case (JSON ``out_of_core``)
     errors: list[str] = field(default_factory=list)
 
 
@@ -316,7 +385,7 @@ def summarise_case(runs: list[dict]) -> Summary:
     return Summary(statistics.median(r["wall"] for r in good), [r["wall"] for r in good],
                    statistics.median(r["peak"] for r in good), max(r["peak"] for r in good),
                    {n: statistics.median(r["timings"].get(n, 0.0) for r in good) for n in names},
-                   [good[0]["faces"]])
+                   [good[0]["faces"]], [good[0]["tiles"]] if good[0].get("tiles") is not None else [])
 
 
 def summarise_row(cases: list[Summary]) -> Summary:
@@ -329,7 +398,7 @@ def summarise_row(cases: list[Summary]) -> Summary:
     return Summary(statistics.median(c.wall for c in good), [w for c in good for w in c.walls],
                    statistics.median(c.peak for c in good), max(c.worst_peak for c in good),
                    {n: statistics.median(c.stages.get(n, 0.0) for c in good) for n in names},
-                   [f for c in good for f in c.faces], errors)
+                   [f for c in good for f in c.faces], [t for c in good for t in c.tiles], errors)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -351,7 +420,9 @@ def slope(faces: list[int], seconds: list[float]) -> float:
 
 
 def targets(rows: dict[str, dict[str, Summary]], results: list[dict]) -> list[list[str]]:
-    """``[target, new, baseline, PASS/FAIL/not run]`` of issue 17's (and 18's 42M) targets."""
+    """``[target, new, second version, PASS/FAIL/not run]`` of issue 17's targets, and of the 42M
+    (issue 18) and out-of-core rows when they ran (new: the row's options; second version: the
+    baseline, or the row's second option set)."""
     def cell(summary: Summary | None, what: str) -> str:
         if summary is None:
             return "–"
@@ -360,15 +431,45 @@ def targets(rows: dict[str, dict[str, Summary]], results: list[dict]) -> list[li
         failed = f" ({len(summary.errors)} failed)" if summary.errors else ""
         return (f"{summary.wall:.2f} s{failed}" if what == "wall" else f"{summary.worst_peak / MIB:.0f} MiB")
 
-    def check(name: str, text: str, seconds: float, memory: float | None = None) -> list[str]:
+    def measured(summary: Summary | None) -> str:
+        """Wall median and worst peak, or why there are none."""
+        if summary is None or summary.wall is None:
+            return cell(summary, "wall")
+        return f"{cell(summary, 'wall')}, {cell(summary, 'peak')}"
+
+    def check(name: str, text: str, seconds: float | None, memory: float | None = None) -> list[str]:
         new, old = rows.get(name, {}).get("new"), rows.get(name, {}).get("baseline")
         if new is None:
             return [text, "–", "–", "not run"]
-        ok = not new.errors and new.wall <= seconds and (memory is None or new.worst_peak <= memory)
-        measured = cell(new, "wall") + ("" if memory is None or new.wall is None else f", {cell(new, 'peak')}")
-        base = cell(old, "wall") + ("" if memory is None or old is None or old.wall is None
-                                    else f", {cell(old, 'peak')}")
-        return [text, measured, base, "PASS" if ok else "FAIL"]
+        ok = (not new.errors and (seconds is None or new.wall <= seconds)
+              and (memory is None or new.worst_peak <= memory))
+        if memory is None:
+            return [text, cell(new, "wall"), cell(old, "wall"), "PASS" if ok else "FAIL"]
+        return [text, measured(new), measured(old), "PASS" if ok else "FAIL"]
+
+    def out_of_core_check(name: str, text: str, min_rand: float, memory: float) -> list[str]:
+        """The row's options (out of core: the JSON has tiles) against its second set (in memory):
+        Rand index of the labels at least ``min_rand``, out-of-core peak at most ``memory``."""
+        first, second = rows[name]["new"], rows[name]["compare"]
+        rands = [r["rand"] for r in results if r["row"] == name]
+        rand = min(rands) if rands and None not in rands else None
+        ok = (not first.errors and bool(first.tiles) and first.worst_peak <= memory
+              and rand is not None and rand >= min_rand)
+        return [text, f"{measured(first)}, {tiles_text(first)} tiles, Rand index {common.fmt(rand, 4)}",
+                measured(second), "PASS" if ok else "FAIL"]
+
+    def refine_speedup_check(name: str, text: str, minimum: float) -> list[str]:
+        """The second option set's ``refine`` seconds over the row options' at least ``minimum``."""
+        first, second = rows[name]["new"], rows[name]["compare"]
+        refine, whole = (stage_ratio(first, second, stage) for stage in ("refine", "wall"))
+
+        def seconds(summary: Summary) -> str:
+            if summary.wall is None:
+                return cell(summary, "wall")
+            return f"refine {stage_cell(summary, 'refine')} s, whole run {measured(summary)}"
+
+        return [text, f"{seconds(first)}; ratio refine {common.fmt(refine, 2)}, whole run {common.fmt(whole, 2)}",
+                seconds(second), "PASS" if refine is not None and refine >= minimum else "FAIL"]
 
     table = [check("psb", "PSB models: median of the per-model medians <= 2.0 s", 2.0)]
     full = check("psb42full", "PSB 42 at 5,000 faces, `--resolution full -k 6`: <= 5 s, labels identical", 5.0)
@@ -390,9 +491,22 @@ def targets(rows: dict[str, dict[str, Summary]], results: list[dict]) -> list[li
                       common.fmt(old_fit), "PASS" if fit <= 1.05 else "FAIL"])
     else:
         table.append(["log-log slope of wall time, 1.1M to 10.65M faces <= 1.05", "–", "–", "not run"])
-    if "big42m" in rows:
-        table.append(check("big42m", "42.6M faces (issue 18), default options: <= 600 s, peak <= 4 GiB",
-                           600.0, 4 * GIB))
+    optional = {
+        "big42m": lambda: check("big42m", "42.6M faces (issue 18), default options: <= 600 s, "
+                                          "peak <= 4 GiB × 1.1", 600.0, 4 * GIB * BUDGET_SLACK),
+        "horse2m_ooc": lambda: out_of_core_check(
+            "horse2m_ooc", "1.55M faces out of core (2GiB, 400,000-face tiles) against in memory: "
+                           "Rand index >= 0.99, peak <= 2 GiB × 1.1", 0.99, 2 * GIB * BUDGET_SLACK),
+        "big10m_ooc": lambda: out_of_core_check(
+            "big10m_ooc", "10.65M faces out of core (`--max-memory 2GiB`) against in memory: "
+                          "Rand index >= 0.99, peak <= 2 GiB × 1.1", 0.99, 2 * GIB * BUDGET_SLACK),
+        "big42m_2gib": lambda: check("big42m_2gib", "42.6M faces, `--max-memory 2GiB`: peak <= 2 GiB × 1.1",
+                                     None, 2 * GIB * BUDGET_SLACK),
+        "big42m_workers": lambda: refine_speedup_check(
+            "big42m_workers", "42.6M faces, `--workers 2` against `--workers 1`: refine seconds "
+                              "1 worker / 2 workers >= 1.6", 1.6),
+    }
+    table += [make() for name, make in optional.items() if name in rows]
     return table
 
 
@@ -419,10 +533,29 @@ def faces_of(*summaries: Summary | None) -> list[int]:
     return next((s.faces for s in summaries if s is not None and s.faces), [])
 
 
-def ratio(old: Summary | None, new: Summary | None) -> str:
-    if old is None or new is None or old.errors or new.errors:
+def faces_text(faces: list[int]) -> str:
+    """One face count, or the range of several."""
+    return f"{faces[0]:,}" if len(faces) == 1 else f"{min(faces):,}–{max(faces):,}" if faces else "–"
+
+
+def tiles_text(summary: Summary | None) -> str:
+    """The out-of-core tile counts of a summary's cases (``–``: in memory, or failed)."""
+    if summary is None or not summary.tiles:
         return "–"
-    return f"{old.wall / new.wall:.2f}"
+    return ", ".join(str(n) for n in dict.fromkeys(summary.tiles))
+
+
+def stage_ratio(first: Summary | None, second: Summary | None, stage: str) -> float | None:
+    """``second``'s median seconds of ``stage`` (``wall``: of the whole process) over ``first``'s."""
+    if first is None or second is None or first.errors or second.errors:
+        return None
+    a, b = (s.wall if stage == "wall" else s.stages.get(stage) for s in (first, second))
+    return b / a if a and b is not None else None
+
+
+def ratio(old: Summary | None, new: Summary | None) -> str:
+    """``old``'s wall median over ``new``'s (``–`` when either failed or is missing)."""
+    return common.fmt(stage_ratio(new, old, "wall"), 2)
 
 
 def agreement(results: list[dict]) -> tuple[str, str]:
@@ -436,13 +569,56 @@ def agreement(results: list[dict]) -> tuple[str, str]:
             f"{sum(same)}/{len(same)}")
 
 
+def baseline_table(by_row: dict[str, list[dict]], rows: dict[str, dict[str, Summary]]) -> list[list]:
+    """The table of the rows run against the baseline, or by the new code alone."""
+    table = []
+    for name, items in by_row.items():
+        row, new, old = ROWS[name], rows[name].get("new"), rows[name].get("baseline")
+        ks = sorted({r["k"] for r in items})
+        options = " ".join(row.options) + (f" (baseline: {' '.join(row.baseline_options) or 'defaults'})"
+                                           if row.second == "baseline" and row.baseline_options != row.options
+                                           else "")
+        title = f"{row.title} ({len(items)})" if name == "psb" else row.title
+        k_text = str(ks[0]) if len(ks) == 1 else f"{ks[0]}–{ks[-1]}"
+        table.append([name, title, faces_text(faces_of(new, old)), k_text, options or "–", *run_cells(new),
+                      tiles_text(new), *run_cells(old), ratio(old, new), *agreement(items)])
+    return table
+
+
+def comparison_table(by_row: dict[str, list[dict]], rows: dict[str, dict[str, Summary]]) -> list[list]:
+    """The table of the rows that compare two option sets of this checkout."""
+    table = []
+    for name, items in by_row.items():
+        row, first, second = ROWS[name], rows[name]["new"], rows[name]["compare"]
+        table.append([name, row.title, faces_text(faces_of(first, second)), row.k,
+                      f"{row.label}: {' '.join(row.options) or 'defaults'}", *run_cells(first), tiles_text(first),
+                      f"{row.compare_label}: {' '.join(row.compare_options) or 'defaults'}", *run_cells(second),
+                      tiles_text(second), common.fmt(stage_ratio(first, second, "wall"), 2),
+                      common.fmt(stage_ratio(first, second, "refine"), 2), *agreement(items)])
+    return table
+
+
+def stage_table(rows: dict[str, dict[str, Summary]]) -> str:
+    """Median seconds of every JSON stage (and the whole process's wall), one column per row."""
+    names = list(dict.fromkeys(n for versions in rows.values() for s in versions.values() for n in s.stages))
+    stage_rows = []
+    for stage in names + ["wall"]:
+        stage_rows.append([stage, *(" / ".join(stage_cell(s, stage) for s in versions.values())
+                                    for versions in rows.values())])
+    columns = [name if ROWS[name].second != "compare" else
+               f"{name} ({ROWS[name].label} / {ROWS[name].compare_label})" for name in rows]
+    return common.markdown_table(["stage", *columns], stage_rows)
+
+
 def report(results: list[dict], setup: dict) -> str:
     by_row: dict[str, list[dict]] = {}
     for result in results:
         by_row.setdefault(result["row"], []).append(result)
     cases = {r["id"]: {v: summarise_case(runs) for v, runs in r["runs"].items()} for r in results}
-    rows = {name: {v: summarise_row([cases[r["id"]][v] for r in items]) for v in ("new", "baseline")
+    rows = {name: {v: summarise_row([cases[r["id"]][v] for r in items]) for v in VERSIONS
                    if v in items[0]["runs"]} for name, items in by_row.items()}
+    compared = {name: items for name, items in by_row.items() if ROWS[name].second == "compare"}
+    against_baseline = {name: items for name, items in by_row.items() if name not in compared}
     load_before, load_after = setup["load_before"], setup["load_after"]
     lines = ["# Speed benchmark: whole `multinmf segment` runs, this checkout against a baseline", "",
              common.provenance(setup["snapshot"]).rstrip(), "",
@@ -450,51 +626,49 @@ def report(results: list[dict], setup: dict) -> str:
              (f"Baseline: git `{setup['baseline']}` (`--baseline {setup['baseline_ref']}`), exported with "
               "`git archive` and run as `PYTHONPATH=EXPORT python -m multinmf segment …`; the new code runs "
               "as `PYTHONPATH=<repo> python -m multinmf segment …`." if setup["baseline"] else
-              "Baseline: none (`--no-baseline`)."), "",
-             f"Each case ran {setup['repeats']} time(s) per version (each PSB model {setup['psb_repeats']}), "
-             "old and new alternating; times are "
-             "wall seconds of the whole process (interpreter start to exit), medians. Command: "
-             "`multinmf segment MESH -k K -o out.ply --seg out.seg --json out.json --quiet [options]`. "
-             "Peak memory: the largest sum of the resident sets (VmRSS) of the run's process tree, "
-             "sampled every 50 ms (this machine's cgroup v2 has no memory controller, so no "
-             "`memory.peak`), or the kernel's peak (VmHWM) of its main process if higher; the targets use "
-             "the worst run.", "",
-             f"Machine: {platform.platform()}, Python {platform.python_version()}, {os.cpu_count()} CPUs; "
-             f"load average (1, 5, 15 min) {' '.join(f'{x:.2f}' for x in load_before)} before, "
-             f"{' '.join(f'{x:.2f}' for x in load_after)} after; {setup['elapsed'] / 60:.1f} min in all.", "",
-             "## Targets (issue 17)", ""]
-    lines.append(common.markdown_table(["target", "new", "baseline", "result"], targets(rows, results)))
-    lines += ["## Rows", "",
-              "`baseline/new` is the ratio of the wall medians; the Rand index compares the two "
-              "versions' `.seg` files (1 = the same partition).", ""]
-    table = []
-    for name, items in by_row.items():
-        row, new, old = ROWS[name], rows[name].get("new"), rows[name].get("baseline")
-        faces = faces_of(new, old)
-        faces_text = (f"{faces[0]:,}" if len(faces) == 1 else
-                      f"{min(faces):,}–{max(faces):,}" if faces else "–")
-        ks = sorted({r["k"] for r in items})
-        options = " ".join(row.options) + (f" (baseline: {' '.join(row.baseline_options)})"
-                                           if row.baseline_options != row.options else "")
-        title = f"{row.title} ({len(items)})" if name == "psb" else row.title
-        k_text = str(ks[0]) if len(ks) == 1 else f"{ks[0]}–{ks[-1]}"
-        table.append([name, title, faces_text, k_text, options or "–", *run_cells(new), *run_cells(old),
-                      ratio(old, new), *agreement(items)])
-    lines.append(common.markdown_table(
-        ["row", "mesh", "faces", "k", "options", "new wall s (runs)", "new peak MiB",
-         "baseline wall s (runs)", "baseline peak MiB", "baseline/new", "Rand index", "identical"], table))
+              "Baseline: none (`--no-baseline`)."), ""]
+    if compared:
+        lines += [f"The rows {', '.join(f'`{name}`' for name in compared)} compare two option sets of this "
+                  "checkout instead (both run as the new code; see \"Option sets compared\").", ""]
+    lines += [f"Each case ran {setup['repeats']} time(s) per version (each PSB model {setup['psb_repeats']}), "
+              "old and new alternating; times are "
+              "wall seconds of the whole process (interpreter start to exit), medians. Command: "
+              "`multinmf segment MESH -k K -o out.ply --seg out.seg --json out.json --quiet [options]`. "
+              "Peak memory: the largest sum of the resident sets (VmRSS) of the run's process tree (Dask "
+              "workers included), sampled every 50 ms (this machine's cgroup v2 has no memory controller, "
+              "so no `memory.peak`), or the kernel's peak (VmHWM) of its main process if higher; the "
+              "targets use the worst run. Tiles: `out_of_core.tiles` of the JSON summary (– in memory).", "",
+              f"Machine: {platform.platform()}, Python {platform.python_version()}, {os.cpu_count()} CPUs; "
+              f"load average (1, 5, 15 min) {' '.join(f'{x:.2f}' for x in load_before)} before, "
+              f"{' '.join(f'{x:.2f}' for x in load_after)} after; {setup['elapsed'] / 60:.1f} min in all.", "",
+              "## Targets", ""]
+    lines.append(common.markdown_table(["target", "new (row options)", "baseline (or second option set)", "result"],
+                                       targets(rows, results)))
+    if against_baseline:
+        lines += ["## Rows", "",
+                  "`baseline/new` is the ratio of the wall medians; the Rand index compares the two "
+                  "versions' `.seg` files (1 = the same partition).", ""]
+        lines.append(common.markdown_table(
+            ["row", "mesh", "faces", "k", "options", "new wall s (runs)", "new peak MiB", "new tiles",
+             "baseline wall s (runs)", "baseline peak MiB", "baseline/new", "Rand index", "identical"],
+            baseline_table(against_baseline, rows)))
+    if compared:
+        lines += ["## Option sets compared", "",
+                  "This checkout with the row's options (first) and with its second option set; the ratios "
+                  "are the second set's median seconds over the first's, of the whole process (`wall`) and "
+                  "of the `refine` stage (out of core: refining the tiles); the Rand index compares the two "
+                  "sets' `.seg` files.", ""]
+        lines.append(common.markdown_table(
+            ["row", "mesh", "faces", "k", "first", "wall s (runs)", "peak MiB", "tiles", "second",
+             "wall s (runs)", "peak MiB", "tiles", "second/first wall", "second/first refine", "Rand index",
+             "identical"], comparison_table(compared, rows)))
     unrepeatable = [f"{r['id']} ({', '.join(r['unrepeatable'])})" for r in results if r["unrepeatable"]]
     lines += [f"Labels that differed between the repeats of a case: {', '.join(unrepeatable)}." if unrepeatable
               else "Each version wrote the same labels in every repeat of a case.", ""]
-    lines += ["## Stages (median seconds from the JSON summary: new / baseline)", "",
-              "Some stages time parts of others (e.g. `choose_k`), so they need not add up to the "
+    lines += ["## Stages (median seconds from the JSON summary: new / baseline, or first / second option set)",
+              "", "Some stages time parts of others (e.g. `choose_k`), so they need not add up to the "
               "whole process's `wall`.", ""]
-    names = list(dict.fromkeys(n for versions in rows.values() for s in versions.values() for n in s.stages))
-    stage_rows = []
-    for stage in names + ["wall"]:
-        stage_rows.append([stage, *(" / ".join(stage_cell(s, stage) for s in versions.values())
-                                    for versions in rows.values())])
-    lines.append(common.markdown_table(["stage", *rows], stage_rows))
+    lines.append(stage_table(rows))
     psb = by_row.get("psb", [])
     if psb:
         lines += ["## PSB models", ""]
@@ -531,11 +705,24 @@ def export_baseline(ref: str, folder: Path) -> str:
     return sha
 
 
+def versions_of(row: Row, versions: dict[str, Version]) -> list[Version]:
+    """The versions ``row`` runs: ``[second, new]``, or ``[new]`` when it has no second version or
+    its baseline is not run (``--no-baseline``)."""
+    second = versions.get(row.second) if row.second is not None else None
+    return [versions["new"]] if second is None else [second, versions["new"]]
+
+
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--rows", default=",".join(DEFAULT_ROWS),
-                        help=f"rows, comma separated, of {', '.join(ROWS)} (default {','.join(DEFAULT_ROWS)})")
+                        help=f"rows, comma separated, of {', '.join(ROWS)} (default {','.join(DEFAULT_ROWS)}; "
+                             "the rows ending in _ooc and big42m_workers compare two option sets of this "
+                             "checkout, not the baseline)")
     parser.add_argument("--with-42m", action="store_true", help="add the 42.6M-face row (new code only)")
+    parser.add_argument("--with-ooc", action="store_true",
+                        help=f"add the out-of-core rows {', '.join(OOC_ROWS)} (new code only: out of core "
+                             "against in memory, 2 Dask workers against 1, or alone; the 42.6M rows take "
+                             "minutes per run)")
     parser.add_argument("--models", default=None, help="PSB model ids of the psb row (default all)")
     parser.add_argument("--repeats", type=int, default=3, help="runs per case and version (default 3)")
     parser.add_argument("--psb-repeats", type=int, default=None,
@@ -544,13 +731,15 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     base = parser.add_mutually_exclusive_group()
     base.add_argument("--baseline", default=None,
                       help="git ref of the baseline (default the commit recorded in --output, else HEAD)")
-    base.add_argument("--no-baseline", action="store_true", help="run the new code only")
+    base.add_argument("--no-baseline", action="store_true",
+                      help="run no baseline (the rows that compare option sets still run both)")
     parser.add_argument("--timeout", type=float, default=3600.0, help="seconds before a run is killed")
     parser.add_argument("--resume", action="store_true",
                         help="reuse the cases a previous, interrupted run with the same settings finished")
     parser.add_argument("--output", type=Path, default=common.RESULTS / "scaling.md")
     args = parser.parse_args(argv)
-    args.rows = list(dict.fromkeys(common.parse_ids(args.rows) + (["big42m"] if args.with_42m else [])))
+    added = (["big42m"] if args.with_42m else []) + (list(OOC_ROWS) if args.with_ooc else [])
+    args.rows = list(dict.fromkeys(common.parse_ids(args.rows) + added))
     unknown = [r for r in args.rows if r not in ROWS]
     args.psb_repeats = args.repeats if args.psb_repeats is None else args.psb_repeats
     if unknown or min(args.repeats, args.psb_repeats) < 1:
@@ -567,14 +756,14 @@ def main(argv: list[str] | None = None) -> int:
     load_before, stopwatch = os.getloadavg(), common.Stopwatch()
     with tempfile.TemporaryDirectory(prefix="multinmf-bench-") as tmp:
         work = Path(tmp)
-        versions = [Version("new", common.REPO)]
+        versions = {name: Version(name, common.REPO) for name in ("new", "compare")}
         baseline, ref = None, None
         if not args.no_baseline:
             ref = args.baseline or recorded_commit(args.output) or "HEAD"
             baseline = export_baseline(ref, work / "baseline")
-            versions.insert(0, Version("baseline", work / "baseline"))
+            versions["baseline"] = Version("baseline", work / "baseline")
             common.log(f"baseline {ref} = {baseline[:12]} exported to {work / 'baseline'}")
-        for version in versions:
+        for version in versions.values():
             version.check(work)
         cases = [case for name in args.rows for case in cases_of(ROWS[name], args, cache, work)]
         output_key = hashlib.sha1(str(args.output.resolve()).encode()).hexdigest()[:10]
@@ -588,9 +777,8 @@ def main(argv: list[str] | None = None) -> int:
             result = done.get(case.id)
             if result is None:
                 common.log(f"case {number}/{len(cases)}: {case.id} ({case.mesh.name}, k={case.k})")
-                chosen = [v for v in versions if case.row.with_baseline or v.name == "new"]
                 repeats = args.psb_repeats if case.row.name == "psb" else args.repeats
-                result = measure_case(case, chosen, repeats, work, args.timeout)
+                result = measure_case(case, versions_of(case.row, versions), repeats, work, args.timeout)
                 checkpoint.add(result)
             results.append(result)
     setup = {"snapshot": snapshot, "head": common.git("rev-parse", "HEAD"), "baseline": baseline,

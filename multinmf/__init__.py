@@ -20,6 +20,8 @@ _PUBLIC = {
     "segment_many": "api",
     "NMFSegmenter": "estimator",
     "SegmentationSolver": "api",
+    "OutOfCoreSolver": "api",
+    "segment_out_of_core": "api",
     "Segmentation": "result",
     "load_mesh": "formats",
 }

@@ -14,25 +14,32 @@ docstrings here are derived from it.
 from __future__ import annotations
 
 import inspect
+import os
 import re
+import tempfile
 import textwrap
+import time
 from functools import cached_property
-from typing import Any, Callable, Sequence
+from pathlib import Path
+from typing import Any, Callable, Iterator, Sequence
 
 import numpy as np
 
-from .affinity import PROXY_ADVICE, AffinityProblem, prepare_affinities
+from .affinity import AffinityProblem, prepare_affinities
 from .errors import ParameterError
 from .factorize import AUTO_K, Factorization, best_factorization, check_k, resolve_k
 from .formats import as_mesh
 from .graph import dual_graph
 from .labels import argmax_labels, finalize_labels
-from .multires import build_proxy, segment_with_proxy
+from .multires import build_proxy, proxy_problems, segment_with_proxy
+from .outofcore import build_tiles, factorize, prepare, segment_tiles
 from .params import PREPARE, keyword_parameters, make_params, numpydoc_parameters, specs
 from .progress import Timer
+from .validation import parse_bytes
 from .result import Segmentation, make_segmentation
 
-__all__ = ["SegmentationSolver", "segment", "segment_many", "with_pipeline_keywords"]
+__all__ = ["OutOfCoreSolver", "SegmentationSolver", "segment", "segment_many", "segment_out_of_core",
+           "with_pipeline_keywords"]
 
 
 def with_pipeline_keywords(function: Callable) -> Callable:
@@ -96,20 +103,12 @@ class SegmentationSolver:
         """The candidate affinity problems of the mesh (of its proxy at ``multires``)."""
         if self.proxy is None:
             return prepare_affinities(self.mesh, **self.params.affinity_options())
-        # the proxy's distances are equal up to float32 rounding with fewer Dijkstra sources
-        return prepare_affinities(self.proxy.mesh, **self.params.affinity_options(), advice=PROXY_ADVICE,
-                                  exact_distances=False)
+        return proxy_problems(self.proxy.mesh, self.params)
 
     def check_k(self, n_segments: Any) -> int | str:
         """Validate a number of segments against the mesh (and the proxy); ``"auto"`` passes."""
         k = check_k(n_segments, self.mesh.n_faces)
-        if self.proxy is not None and k != AUTO_K and k > self.proxy.mesh.n_faces:
-            n_proxy = self.proxy.mesh.n_faces
-            if n_proxy < self.params.proxy_faces:  # the mesh itself simplifies to fewer faces
-                raise ParameterError(f"n_segments={k} exceeds the {n_proxy} distinct faces the mesh "
-                                     f"simplifies to (repeated or degenerate faces)")
-            raise ParameterError(f"n_segments={k} exceeds the {n_proxy} faces of the proxy; raise --proxy-faces")
-        return k
+        return k if self.proxy is None else _check_proxy_k(k, self.proxy.mesh.n_faces, self.params.proxy_faces)
 
     def segment(self, n_segments: int | str = 5, **params: Any) -> Segmentation:
         """Segment the mesh into ``n_segments`` parts (``"auto"``: the largest eigengap, k ≤ 12).
@@ -151,6 +150,16 @@ class SegmentationSolver:
             problem, factors, labels = best_factorization(self.problems, k, params, final_labels)
         return make_segmentation(problem.mesh, labels, factors, k, {**problem.timings, **timer.seconds},
                                  params, info={"chosen_affinity": problem.kind})
+
+
+def _check_proxy_k(k: int | str, n_proxy: int, proxy_faces: int) -> int | str:
+    """Refuse a k over the ``n_proxy`` faces of a proxy sought with ``proxy_faces``."""
+    if k == AUTO_K or k <= n_proxy:
+        return k
+    if n_proxy < proxy_faces:  # the mesh itself simplifies to fewer faces
+        raise ParameterError(f"n_segments={k} exceeds the {n_proxy} distinct faces the mesh "
+                             f"simplifies to (repeated or degenerate faces)")
+    raise ParameterError(f"n_segments={k} exceeds the {n_proxy} faces of the proxy; raise --proxy-faces")
 
 
 with_pipeline_keywords(SegmentationSolver.__init__)
@@ -206,3 +215,94 @@ def segment(mesh: Any, F: Any = None, n_segments: int | str = 5, *, map_patches:
     Segmentation
     """
     return segment_many(mesh, F, [n_segments], map_patches=map_patches, **params)[0]
+
+
+class OutOfCoreSolver:
+    """Segment a binary PLY mesh larger than memory for any number of segments, within the
+    ``max_memory`` budget, in tiles (see :mod:`multinmf.outofcore`).
+
+    The faces are read from the file a block at a time; the proxy is the one the whole mesh in
+    memory would give, and the boundaries are refined tile by tile. The proxy and its problems
+    are made once; each :meth:`segments` call cuts the mesh into tiles once for all its values
+    of k, factorises the proxy, refines and stitches the tiles for each k, and removes the tiles'
+    files.
+
+    Parameters
+    ----------
+    path : str or path-like
+        A binary PLY file of triangles.
+    tile_dir : path-like, optional
+        The directory in which the tiles' files go, in a directory of their own (every Dask worker
+        must see it: a shared filesystem); default the system's temporary directory.
+    workers : int, default 1
+        How many tiles ``map_tiles`` refines at once: the tiles are sized so that all of them fit
+        in the budget together.
+    tile_faces : int, optional
+        At most this many faces per tile (default: as many as the budget allows).
+    map_tiles : callable, default ``map``
+        ``map``-like engine for the tiles, e.g. :class:`multinmf.cluster.ClusterMap` (same labels).
+    {parameters}
+
+    Raises
+    ------
+    MemoryBudgetError
+        ``max_memory`` is below :func:`multinmf.outofcore.memory_floor` for the file's counts
+        (checked from its header, before the mesh is read).
+    """
+
+    def __init__(self, path: str | os.PathLike, *, tile_dir: str | os.PathLike | None = None, workers: int = 1,
+                 tile_faces: int | None = None, map_tiles: Callable = map, **params: Any) -> None:
+        self.params = make_params(params)
+        self.tile_dir, self.map_tiles = tile_dir, map_tiles
+        self.run = prepare(path, self.params, parse_bytes(self.params.max_memory), workers, tile_faces)
+        self.mesh = self.run.mesh
+
+    def check_k(self, n_segments: Any) -> int | str:
+        """Validate a number of segments against the mesh and its proxy; ``"auto"`` passes."""
+        k = check_k(n_segments, self.mesh.n_faces)
+        return _check_proxy_k(k, self.run.proxy.n_faces, self.params.proxy_faces)
+
+    def segment(self, n_segments: int | str = 5) -> Segmentation:
+        """The :class:`Segmentation` into ``n_segments`` parts, without memberships."""
+        return next(self.segments([n_segments]))
+
+    def segments(self, n_segments: Sequence[int | str]) -> Iterator[Segmentation]:
+        """One :class:`Segmentation` per value of ``n_segments``, in turn (every k checked first):
+        the mesh is cut into tiles once for all of them; the tiles' files are removed at the end."""
+        ks = [self.check_k(k) for k in n_segments]
+        with tempfile.TemporaryDirectory(prefix="multinmf-tiles-", dir=self.tile_dir) as directory:
+            start = time.perf_counter()
+            tiles = build_tiles(self.run, self.params, Path(directory))
+            seconds = time.perf_counter() - start
+            for k in ks:
+                yield segment_tiles(self.run, factorize(self.run, k, self.params), tiles, self.params,
+                                    self.map_tiles, seconds)
+
+
+with_pipeline_keywords(OutOfCoreSolver.__init__)
+OutOfCoreSolver.__doc__ = document_parameters(OutOfCoreSolver.__doc__)
+
+
+@with_pipeline_keywords
+def segment_out_of_core(path: str | os.PathLike, n_segments: Sequence[int | str] = (5,), *,
+                        tile_dir: str | os.PathLike | None = None, workers: int = 1, tile_faces: int | None = None,
+                        map_tiles: Callable = map, **params: Any) -> list[Segmentation]:
+    """Function twin of :class:`OutOfCoreSolver`: one :class:`Segmentation` (without memberships)
+    per value of ``n_segments``, every k checked before the tiles are refined.
+
+    Parameters
+    ----------
+    path : str or path-like
+        A binary PLY file of triangles.
+    n_segments : sequence of int or "auto"
+    tile_dir, workers, tile_faces, map_tiles
+        See :class:`OutOfCoreSolver`.
+    {parameters}
+
+    Returns
+    -------
+    list of Segmentation
+    """
+    solver = OutOfCoreSolver(path, tile_dir=tile_dir, workers=workers, tile_faces=tile_faces, map_tiles=map_tiles,
+                             **params)
+    return list(solver.segments(n_segments))

@@ -57,11 +57,12 @@ class ClusterMap:
     """``map(function, problems)`` on a Dask cluster, for the refinement's patch problems.
 
     The problems are sent in about ``chunks_per_thread`` chunks per worker thread (one patch is
-    often a few milliseconds of work, less than a task's overhead) and the results come back in
-    order, so the labels are those of the built-in ``map``.
+    often a few milliseconds of work, less than a task's overhead; None sends one task per
+    problem, for problems of seconds such as tiles) and the results come back in order, so the
+    labels are those of the built-in ``map``.
     """
 
-    def __init__(self, client, chunks_per_thread: int = 4) -> None:
+    def __init__(self, client, chunks_per_thread: int | None = 4) -> None:
         self.client, self.chunks_per_thread = client, chunks_per_thread
 
     def __call__(self, function: Callable, problems) -> Any:
@@ -69,7 +70,8 @@ class ClusterMap:
         if not problems:
             return
         threads = max(1, sum(self.client.nthreads().values()))
-        n_chunks = min(len(problems), self.chunks_per_thread * threads)
+        n_chunks = len(problems) if self.chunks_per_thread is None else min(len(problems),
+                                                                              self.chunks_per_thread * threads)
         bounds = [len(problems) * i // n_chunks for i in range(n_chunks + 1)]
         futures = [self.client.submit(_solve_chunk, function, problems[a:b], pure=False)
                    for a, b in zip(bounds[:-1], bounds[1:])]

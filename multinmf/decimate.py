@@ -6,7 +6,7 @@ decimation neither stalls nor leaves uneven faces; see :func:`decimate`.
 
 from __future__ import annotations
 
-from typing import Sequence
+from typing import Callable, Iterable, Iterator, Sequence
 
 import fast_simplification
 import numpy as np
@@ -77,36 +77,95 @@ def decimate_parts(vertices: np.ndarray, faces: np.ndarray, part: np.ndarray,
         :func:`decimate`'s ``(V, F)`` of each part with a positive target, in part order.
     """
     faces = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
-    part, targets = np.asarray(part, dtype=np.int64), np.asarray(targets, dtype=np.int64)
-    proper = (faces[:, 0] != faces[:, 1]) & (faces[:, 1] != faces[:, 2]) & (faces[:, 2] != faces[:, 0])
-    if not proper.all():
-        faces, part = faces[proper], part[proper]
-    vertices = np.asarray(vertices, dtype=np.float64)
-    counts = np.bincount(part, minlength=len(targets))
+    part = np.asarray(part, dtype=np.int64)
+    return decimate_part_blocks(np.asarray(vertices, dtype=np.float64), lambda: iter([(faces, part)]), targets)
+
+
+#: A source of faces read block by block: each call starts a new pass and yields ``(faces, part)``
+#: blocks, ``(b, 3)`` int64 vertex indices and the ``(b,)`` part of each face, in a fixed order.
+FaceBlocks = Callable[[], Iterable[tuple[np.ndarray, np.ndarray]]]
+
+
+def decimate_part_blocks(vertices: np.ndarray, face_blocks: FaceBlocks,
+                         targets: Sequence[int]) -> list[tuple[np.ndarray, np.ndarray]]:
+    """:func:`decimate_parts` of faces read block by block, so that a mesh larger than memory (read
+    from its file a block at a time) gives the proxy the whole mesh in memory would give.
+
+    Only the faces that the fine cell merge keeps, and those of the parts it does not merge, are
+    ever held together; the passes over ``face_blocks`` number three or four.
+
+    Parameters
+    ----------
+    vertices : (n, 3) float array
+        float32 or float64; no float64 copy is made.
+    face_blocks : FaceBlocks
+        The welded triangles and their parts (degenerate triangles are skipped).
+    targets : sequence of int
+
+    Returns
+    -------
+    list of (V, F)
+        As :func:`decimate_parts`, float64 vertices.
+    """
+    targets = np.asarray(targets, dtype=np.int64)
+    counts = np.zeros(len(targets), dtype=np.int64)
+    for _, part in _proper_blocks(face_blocks):
+        counts += np.bincount(part, minlength=len(targets))
     large = (targets > 0) & (counts > _CLUSTER_RATIO * targets)
-    pieces = _clustered_pieces(vertices, faces, part, targets, large) if large.any() else {}
-    left = [p for p in np.flatnonzero(targets > 0) if p not in pieces]
-    if left:
+    pieces = _clustered_pieces(vertices, face_blocks, targets, large, int(counts[large].sum())) if large.any() else {}
+    left = np.array([p for p in np.flatnonzero(targets > 0) if p not in pieces], dtype=np.int64)
+    if len(left):
+        faces, part = _gather(face_blocks, np.isin(np.arange(len(targets)), left))
         order = np.argsort(part, kind="stable")
-        starts = np.r_[0, np.cumsum(counts)]
+        starts = np.r_[0, np.cumsum(np.bincount(part, minlength=len(targets)))]
         for p in left:
             V, F = _compact(vertices, faces[order[starts[p]:starts[p + 1]]])
+            V = np.asarray(V, dtype=np.float64)
             pieces[p] = (V, F) if len(F) <= targets[p] else _simplify(*_weld_short_edges(V, F), int(targets[p]))
     return [pieces[p] for p in np.flatnonzero(targets > 0)]
 
 
-def _clustered_pieces(vertices: np.ndarray, faces: np.ndarray, part: np.ndarray, targets: np.ndarray,
-                      large: np.ndarray) -> dict[int, tuple[np.ndarray, np.ndarray]]:
-    """The parts where ``large`` is true, clustered on one grid, then each decimated: ``{part: (V, F)}``,
-    without the parts that clustering folded below their targets."""
-    in_large = large[part]
-    if not in_large.all():
-        faces, part = faces[in_large], part[in_large]
+def _proper_blocks(face_blocks: FaceBlocks) -> Iterator[tuple[np.ndarray, np.ndarray]]:
+    """The blocks of ``face_blocks`` without their degenerate triangles (a vertex repeated)."""
+    for faces, part in face_blocks():
+        proper = (faces[:, 0] != faces[:, 1]) & (faces[:, 1] != faces[:, 2]) & (faces[:, 2] != faces[:, 0])
+        yield (faces, part) if proper.all() else (faces[proper], part[proper])
+
+
+def _parts_blocks(face_blocks: FaceBlocks, chosen: np.ndarray) -> FaceBlocks:
+    """``face_blocks`` reduced to the proper faces of the parts where ``chosen`` is true."""
+    def reduced() -> Iterator[tuple[np.ndarray, np.ndarray]]:
+        for faces, part in _proper_blocks(face_blocks):
+            inside = chosen[part]
+            yield (faces, part) if inside.all() else (faces[inside], part[inside])
+    return reduced
+
+
+def _gather(face_blocks: FaceBlocks, chosen: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The proper faces of the parts where ``chosen`` is true, and their parts, in memory."""
+    pieces = list(_parts_blocks(face_blocks, chosen)())
+    if len(pieces) == 1:
+        return pieces[0]
+    return (np.concatenate([f for f, _ in pieces] or [np.zeros((0, 3), np.int64)]),
+            np.concatenate([p for _, p in pieces] or [np.zeros(0, np.int64)]))
+
+
+def _clustered_pieces(vertices: np.ndarray, face_blocks: FaceBlocks, targets: np.ndarray, large: np.ndarray,
+                      n_large: int) -> dict[int, tuple[np.ndarray, np.ndarray]]:
+    """The parts where ``large`` is true (``n_large`` proper faces), clustered on one grid, then each
+    decimated: ``{part: (V, F)}``, without the parts that clustering folded below their targets."""
+    large_blocks = _parts_blocks(face_blocks, large)
     n_faces = _CLUSTER_FACES * int(targets[large].sum())
-    if len(faces) > _FINE_CELLS * n_faces:
-        merged_V, merged_F, source = _merge_cells(vertices, faces, part, _FINE_CELLS * n_faces)
-        if len(merged_F) >= n_faces:  # a surface folded far beyond its box can collapse to nothing
-            vertices, faces, part = merged_V, merged_F, part.take(source)
+    merged = None
+    if n_large > _FINE_CELLS * n_faces:
+        merged = _merge_cells(vertices, large_blocks, n_large, _FINE_CELLS * n_faces)
+        if len(merged[1]) < n_faces:  # a surface folded far beyond its box can collapse to nothing
+            merged = None
+    if merged is None:
+        faces, part = _gather(face_blocks, large)
+        vertices = np.asarray(vertices, dtype=np.float64)
+    else:
+        vertices, faces, part = merged
     V, F, source = _cluster_vertices(vertices, faces, n_faces)
     part_of_face = part.take(source)
     pieces = {}
@@ -268,40 +327,78 @@ def _grid_cells(vertices: np.ndarray, faces: np.ndarray, n_faces: int) -> np.nda
     """(n,) int64 cell of each vertex on a grid sized for about ``n_faces`` faces of the surface
     ``faces`` (cells of area ``h^2`` hold about three faces: see :func:`_cluster_vertices`), or
     None when the faces have no area."""
-    if len(faces) == 0:
+    return _cells_of_sample(vertices, faces[::_sample_stride(len(faces))], len(faces), n_faces)
+
+
+def _sample_stride(n_faces: int) -> int:
+    """Every how many faces one is sampled for the area of :func:`_grid_cells` (a regular sample
+    of 100,000 faces gives plenty for a cell size)."""
+    return max(1, n_faces // 100_000)
+
+
+def _cells_of_sample(vertices: np.ndarray, sample: np.ndarray, n_total: int, n_faces: int) -> np.ndarray | None:
+    """:func:`_grid_cells` with the area of a surface of ``n_total`` faces estimated from ``sample``."""
+    if n_total == 0:
         return None
-    stride = max(1, len(faces) // 100_000)  # the area of a regular sample is plenty for a cell size
-    sample = faces[::stride]
-    a, b, c = (vertices[sample[:, i]] for i in range(3))
+    a, b, c = (np.asarray(vertices[sample[:, i]], dtype=np.float64) for i in range(3))
     cross = np.cross(b - a, c - a)
-    area = 0.5 * np.sqrt(np.einsum("ij,ij->i", cross, cross)).sum() * (len(faces) / len(sample))
+    area = 0.5 * np.sqrt(np.einsum("ij,ij->i", cross, cross)).sum() * (n_total / len(sample))
     h = np.sqrt(3.0 * area / max(n_faces, 1))
     if not h > 0:
         return None
-    cell_id = np.zeros(len(vertices), dtype=np.int64)
-    for k in range(3):  # cell_id = (cell_0 * dims_1 + cell_1) * dims_2 + cell_2, one (n,) column at a time
-        cell = vertices[:, k] - vertices[:, k].min()
-        cell /= h
-        cell = np.floor(cell, out=cell).astype(np.int64)
-        cell_id *= int(cell.max()) + 1
-        cell_id += cell
+    low = [float(np.min(vertices[:, k])) for k in range(3)]
+    dims = [int(np.floor((float(np.max(vertices[:, k])) - low[k]) / h)) + 1 for k in range(3)]
+    cell_id = np.empty(len(vertices), dtype=np.int64)
+    for chunk in _vertex_chunks(len(vertices)):  # cell_id = (cell_0 * dims_1 + cell_1) * dims_2 + cell_2
+        ids = cell_id[chunk]
+        ids[:] = 0
+        for k in range(3):
+            cell = np.asarray(vertices[chunk, k], dtype=np.float64) - low[k]
+            cell /= h
+            ids *= dims[k]
+            ids += np.floor(cell, out=cell).astype(np.int64)
     return cell_id
 
 
-def _merge_cells(vertices: np.ndarray, faces: np.ndarray, part: np.ndarray,
+def _vertex_chunks(n: int) -> Iterator[slice]:
+    """Slices of ``_VERTEX_CHUNK`` over ``range(n)``: per-vertex passes without (n,) temporaries."""
+    return (slice(start, min(start + _VERTEX_CHUNK, n)) for start in range(0, n, _VERTEX_CHUNK))
+
+
+#: Vertices per chunk of the per-vertex passes of :func:`_merge_cells`.
+_VERTEX_CHUNK = 1 << 20
+
+
+def _dense_in_place(keys: np.ndarray) -> int:
+    """Replace every key by its rank among the distinct keys (``np.unique``'s inverse) a chunk at a
+    time, without its (n,) sort; returns the number of distinct keys."""
+    distinct = np.unique(np.concatenate([np.unique(keys[chunk]) for chunk in _vertex_chunks(len(keys))]))
+    for chunk in _vertex_chunks(len(keys)):
+        keys[chunk] = np.searchsorted(distinct, keys[chunk])
+    return len(distinct)
+
+
+def _merge_cells(vertices: np.ndarray, face_blocks: FaceBlocks, n_total: int,
                  n_faces: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Merge the vertices of each part in each cell of a grid sized for about ``n_faces`` faces,
-    connected or not: ``(V, F, source)`` as :func:`_cluster_vertices` (a vertex that two parts
-    share goes with one of them)."""
-    cell_id = _grid_cells(vertices, faces, n_faces)
+    connected or not: ``(V, F, part)``, ``part`` that of each face of ``F`` (a vertex that two parts
+    share goes with one of them). ``face_blocks`` holds ``n_total`` proper faces."""
+    stride = _sample_stride(n_total)
+    vertex_part = np.zeros(len(vertices), dtype=np.int32 if len(vertices) < 2**31 else np.int64)
+    sample, seen, top_part = [], 0, 0
+    for faces, part in face_blocks():
+        sample.append(faces[(stride - seen) % stride::stride])
+        seen += len(faces)
+        vertex_part[faces] = part[:, None]
+        top_part = max(top_part, int(part.max(initial=0)))
+    cell_id = _cells_of_sample(vertices, np.concatenate(sample), n_total, n_faces)
     if cell_id is None:
-        return vertices, faces, np.arange(len(faces))
-    vertex_part = np.zeros(len(vertices), dtype=np.int64)
-    vertex_part[faces] = part[:, None]
-    cell_id *= int(part.max()) + 1
+        return vertices[:0], np.zeros((0, 3), np.int64), np.zeros(0, np.int64)  # no area: nothing merged
+    cell_id *= top_part + 1
     cell_id += vertex_part
-    cells, group = np.unique(cell_id, return_inverse=True)
-    return _merge_groups(vertices, faces, len(cells), group)
+    del vertex_part
+    n_cells = _dense_in_place(cell_id)
+    return _merge_tagged(vertices, n_cells, cell_id, face_blocks())
 
 
 def _merge_connected(vertices: np.ndarray, faces: np.ndarray, a: np.ndarray,
@@ -319,15 +416,24 @@ def _merge_groups(vertices: np.ndarray, faces: np.ndarray, n_groups: int,
                   group: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Merge the vertices of each of ``n_groups`` groups (``group``: (n,) the group of each vertex)
     into their means, and the faces as :func:`_merge_connected` does."""
+    tagged = ((faces[block], np.arange(block.start, block.stop)) for block in blocks(len(faces)))
+    return _merge_tagged(vertices, n_groups, group, tagged)
+
+
+def _merge_tagged(vertices: np.ndarray, n_groups: int, group: np.ndarray,
+                  face_blocks: Iterable[tuple[np.ndarray, np.ndarray]]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`_merge_groups` of faces given in blocks ``(faces, tag)``: ``(V, F, tag)``, the tag of
+    the face each face of ``F`` comes from (its index, or its part)."""
     count = np.bincount(group, minlength=n_groups)
     V = np.stack([np.bincount(group, vertices[:, k], n_groups) for k in range(3)], axis=1) / count[:, None]
     kept, F = [], []
-    for block in blocks(len(faces)):  # most faces of a fine mesh fold: a block at a time, no (f, 3) copy
-        block_F = group.take(faces[block])
-        proper = np.flatnonzero((block_F[:, 0] != block_F[:, 1]) & (block_F[:, 1] != block_F[:, 2])
-                                & (block_F[:, 2] != block_F[:, 0]))
-        kept.append(proper + block.start)
-        F.append(block_F[proper])
+    for faces, tag in face_blocks:
+        for block in blocks(len(faces)):  # most faces of a fine mesh fold: a block at a time, no (f, 3) copy
+            block_F = group.take(faces[block])
+            proper = np.flatnonzero((block_F[:, 0] != block_F[:, 1]) & (block_F[:, 1] != block_F[:, 2])
+                                    & (block_F[:, 2] != block_F[:, 0]))
+            kept.append(tag[block][proper])
+            F.append(block_F[proper])
     kept, F = np.concatenate(kept or [np.zeros(0, np.int64)]), np.concatenate(F or [np.zeros((0, 3), np.int64)])
     if not _may_repeat(F):
         return *_compact(V, F), kept

@@ -180,7 +180,39 @@ def merge_small_regions(
     """
     labels, n = dense_ids(labels)
     region_area = np.bincount(labels, weights=areas, minlength=n)
-    neighbours = _region_boundaries(labels, graph, edge_lengths, n)
+    i, j = graph.pairs.T
+    li, lj = labels[i], labels[j]
+    cut = li != lj
+    boundary = sp.coo_matrix((edge_lengths[cut], (li[cut], lj[cut])), shape=(n, n))
+    return merge_region_graph(region_area, boundary, min_area)[labels]
+
+
+def merge_region_graph(region_area: np.ndarray, boundary: sp.spmatrix, min_area: float) -> np.ndarray:
+    """The merging of :func:`merge_small_regions` on the region adjacency graph itself.
+
+    Parameters
+    ----------
+    region_area : (n,) float array
+        Area of each region.
+    boundary : (n, n) sparse matrix
+        Boundary length between regions (an entry per shared edge or summed, either triangle or
+        both: the matrix is symmetrised and duplicates summed).
+    min_area : float
+
+    Returns
+    -------
+    (n,) int64 array
+        The region each region ends in (itself when it is kept).
+    """
+    n = len(region_area)
+    boundary = sp.coo_matrix(boundary)
+    symmetric = sp.coo_matrix((np.r_[boundary.data, boundary.data], (np.r_[boundary.row, boundary.col],
+                                                                      np.r_[boundary.col, boundary.row])),
+                              shape=(n, n)).tocsr()
+    symmetric.sum_duplicates()
+    indptr, indices, data = symmetric.indptr, symmetric.indices.tolist(), symmetric.data.tolist()
+    neighbours = [dict(zip(indices[indptr[r]:indptr[r + 1]], data[indptr[r]:indptr[r + 1]])) for r in range(n)]
+    region_area = np.array(region_area, dtype=np.float64)
     parent = np.arange(n)
     heap = [(region_area[r], r) for r in np.flatnonzero(region_area < min_area)]
     heapq.heapify(heap)
@@ -197,22 +229,8 @@ def merge_small_regions(
     while True:  # resolve chains of merges
         grand = parent[parent]
         if np.array_equal(grand, parent):
-            return parent[labels]
+            return parent
         parent = grand
-
-
-def _region_boundaries(labels, graph, edge_lengths, n) -> list[dict[int, float]]:
-    """Per region, the total boundary length shared with each neighbouring region."""
-    i, j = graph.pairs.T
-    li, lj = labels[i], labels[j]
-    cut = li != lj
-    boundary = sp.coo_matrix(
-        (np.r_[edge_lengths[cut], edge_lengths[cut]], (np.r_[li[cut], lj[cut]], np.r_[lj[cut], li[cut]])),
-        shape=(n, n),
-    ).tocsr()
-    boundary.sum_duplicates()
-    indptr, indices, data = boundary.indptr, boundary.indices.tolist(), boundary.data.tolist()
-    return [dict(zip(indices[indptr[r]:indptr[r + 1]], data[indptr[r]:indptr[r + 1]])) for r in range(n)]
 
 
 def _absorb(neighbours: list[dict[int, float]], region: int, target: int) -> None:
@@ -320,7 +338,7 @@ def snap_to_creases(labels: np.ndarray, mesh: Mesh, graph: DualGraph, reach: flo
     dense, n_labels = dense_ids(labels)
     votes = sp.coo_matrix((area, (patch, dense)), shape=(n_patches, n_labels)).toarray()
     majority = np.argmax(votes, axis=1)[patch]
-    far = _distance_from_creases(mesh, graph, smooth, reach) > reach
+    far = distance_from_creases(mesh, graph, smooth, reach) > reach
     piece = patch * np.int64(n_labels) + dense
     reaches_far = np.zeros(n_patches * n_labels, dtype=bool)
     reaches_far[piece[far]] = True
@@ -331,7 +349,7 @@ def snap_to_creases(labels: np.ndarray, mesh: Mesh, graph: DualGraph, reach: flo
     return np.unique(labels)[snapped]
 
 
-def _distance_from_creases(mesh: Mesh, graph: DualGraph, smooth: np.ndarray, limit: float) -> np.ndarray:
+def distance_from_creases(mesh: Mesh, graph: DualGraph, smooth: np.ndarray, limit: float) -> np.ndarray:
     """(m,) distance of every face's centroid from the nearest crease, along the faces (inf past ``limit``)."""
     on_crease = np.zeros(mesh.n_faces, dtype=bool)
     on_crease[graph.pairs[~smooth].ravel()] = True

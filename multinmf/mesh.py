@@ -119,7 +119,7 @@ class Mesh:
         Connectivity (dual graph, components) is computed on these, so that triangle soups such
         as STL files or meshes with duplicated vertices are still connected surfaces.
         """
-        representative = _lowest_index_at_position(self.vertices)
+        representative = lowest_index_at_position(self.vertices)
         return self.faces if representative is None else representative[self.faces]
 
     def to_source(self, per_triangle: np.ndarray) -> np.ndarray:
@@ -193,7 +193,8 @@ def face_geometry(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, 
 
     Parameters
     ----------
-    vertices : (n, 3) float64 array
+    vertices : (n, 3) float array
+        float32 coordinates are computed with as float64.
     faces : (m, 3) int array
 
     Returns
@@ -206,7 +207,7 @@ def face_geometry(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, 
     """
     m = len(faces)
     cross, centroids = np.empty((m, 3)), np.empty((m, 3))
-    columns = [np.ascontiguousarray(vertices[:, k]) for k in range(3)]  # (n,) gathers beat (n, 3) ones
+    columns = [np.ascontiguousarray(vertices[:, k], dtype=np.float64) for k in range(3)]  # (n,) gathers beat (n, 3)
     for block in blocks(m):
         u, v = [], []
         for k, x in enumerate(columns):
@@ -220,6 +221,16 @@ def face_geometry(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, 
             np.multiply(u[i], v[j], out=cross[block, k])
             cross[block, k] -= u[j] * v[i]
     return cross, centroids
+
+
+def block_geometry(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`face_geometry` of a block of faces of a large mesh (the same bits): the corners are
+    gathered as rows, where :func:`face_geometry` copies whole columns of ``vertices`` first."""
+    a, b, c = (np.asarray(vertices.take(faces[:, corner], axis=0), dtype=np.float64) for corner in range(3))
+    centroids = a + b
+    centroids += c
+    centroids /= 3.0
+    return np.cross(b - a, c - a), centroids
 
 
 def row_hashes(columns: list[np.ndarray]) -> np.ndarray:
@@ -244,7 +255,7 @@ def blocks(n: int) -> Iterator[slice]:
 _HASH_MULTIPLIERS = (np.uint64(0x9E3779B97F4A7C15), np.uint64(0xBF58476D1CE4E5B9), np.uint64(0x94D049BB133111EB))
 
 
-def _lowest_index_at_position(vertices: np.ndarray) -> np.ndarray | None:
+def lowest_index_at_position(vertices: np.ndarray) -> np.ndarray | None:
     """(n,) int64 lowest index of the vertices at each vertex's position (coordinates equal as
     floats: ``-0.0 == 0.0``), or None when no two vertices share a position.
 

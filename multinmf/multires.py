@@ -16,9 +16,9 @@ from typing import Callable, Sequence
 import numpy as np
 from scipy.spatial import cKDTree
 
-from .affinity import AffinityProblem
+from .affinity import PROXY_ADVICE, AffinityProblem, prepare_affinities
 from .decimate import decimate_parts
-from .factorize import best_factorization, resolve_k
+from .factorize import Factorization, best_factorization, resolve_k
 from .graph import DualGraph
 from .labels import absorb_fragments, argmax_labels, finalize_labels, snap_to_creases
 from .mesh import Mesh
@@ -75,33 +75,77 @@ def build_proxy(mesh: Mesh, graph: DualGraph, target_faces: int, min_region_frac
     Proxy
     """
     if mesh.n_faces <= target_faces:
-        return Proxy(mesh, np.arange(mesh.n_faces), _mean_edge_length(mesh), False)
+        return Proxy(mesh, np.arange(mesh.n_faces), mean_edge_length(mesh), False)
     n_components, component = graph.components()
     area = np.bincount(component, weights=mesh.face_areas, minlength=n_components)
+    targets = component_targets(area, target_faces, min_region_fraction)
+    pieces = decimate_parts(mesh.vertices, mesh.welded_faces, component, targets)
+    locator = ProxyLocator.of_pieces(pieces, np.flatnonzero(targets))
+    proxy = Mesh(locator.vertices, locator.faces, np.arange(len(locator.faces)), len(locator.faces),
+                 f"{mesh.name} (proxy)")
+    return Proxy(proxy, locator.nearest(mesh.face_centroids, component), mean_edge_length(proxy), True)
+
+
+def component_targets(area: np.ndarray, target_faces: int, min_region_fraction: float) -> np.ndarray:
+    """(c,) int64 proxy face count of each connected component, of areas ``area``: in proportion
+    to its area (at least :data:`MIN_COMPONENT_FACES`), 0 for the components left out (less than
+    ``min_region_fraction`` of the area, except the largest)."""
     kept = area >= min_region_fraction * area.sum()
     kept[np.argmax(area)] = True
-    order = np.argsort(component, kind="stable")
-    starts = np.r_[0, np.cumsum(np.bincount(component, minlength=n_components))]
     budget = target_faces * area / area[kept].sum()
-    targets = np.where(kept, np.maximum(MIN_COMPONENT_FACES, budget.astype(np.int64)), 0)
-    pieces = decimate_parts(mesh.vertices, mesh.welded_faces, component, targets)
+    return np.where(kept, np.maximum(MIN_COMPONENT_FACES, budget.astype(np.int64)), 0)
 
-    vertices, faces, nearest = [], [], np.empty(mesh.n_faces, dtype=np.int64)
-    n_vertices = n_faces = 0
-    for c, (V, F) in zip(np.flatnonzero(kept), pieces):
-        members = order[starts[c]:starts[c + 1]]
-        if len(members) and members[-1] - members[0] == len(members) - 1:
-            members = slice(members[0], members[-1] + 1)  # contiguous: views instead of copies
-        nearest[members] = n_faces + _nearest(cKDTree(V[F].mean(axis=1)), mesh.face_centroids[members])
-        vertices.append(V)
-        faces.append(F + n_vertices)
-        n_vertices, n_faces = n_vertices + len(V), n_faces + len(F)
-    V, F = np.concatenate(vertices), np.concatenate(faces)
-    left_out = ~kept[component]
-    if left_out.any():
-        nearest[left_out] = _nearest(cKDTree(V[F].mean(axis=1)), mesh.face_centroids[left_out])
-    proxy = Mesh(V, F, np.arange(len(F)), len(F), f"{mesh.name} (proxy)")
-    return Proxy(proxy, nearest, _mean_edge_length(proxy), True)
+
+@dataclass(frozen=True, eq=False)
+class ProxyLocator:
+    """The proxy of a mesh's components and, for any faces of the mesh, their proxy faces.
+
+    Attributes
+    ----------
+    vertices : (n, 3) float64 array
+    faces : (p, 3) int64 array
+        The proxy: the decimated components one after the other.
+    component_faces : dict
+        Component id -> the slice of ``faces`` that is its decimated copy.
+    """
+
+    vertices: np.ndarray
+    faces: np.ndarray
+    component_faces: dict[int, slice]
+
+    @classmethod
+    def of_pieces(cls, pieces: Sequence[tuple[np.ndarray, np.ndarray]], components: Sequence[int]) -> ProxyLocator:
+        """The proxy made of the decimated ``pieces`` ``(V, F)`` of ``components``, in order."""
+        vertices, faces, component_faces = [], [], {}
+        n_vertices = n_faces = 0
+        for c, (V, F) in zip(components, pieces):
+            vertices.append(V)
+            faces.append(F + n_vertices)
+            component_faces[int(c)] = slice(n_faces, n_faces + len(F))
+            n_vertices, n_faces = n_vertices + len(V), n_faces + len(F)
+        return cls(np.concatenate(vertices), np.concatenate(faces), component_faces)
+
+    def nearest(self, points: np.ndarray, component: np.ndarray) -> np.ndarray:
+        """(m,) int64 index of the proxy face nearest each point (face centroid) in the point's
+        component, or anywhere in the proxy for the components left out of it."""
+        centroids = self.vertices[self.faces].mean(axis=1)
+        nearest = np.empty(len(points), dtype=np.int64)
+        n_components = int(component.max(initial=-1)) + 1
+        order = np.argsort(component, kind="stable")
+        starts = np.r_[0, np.cumsum(np.bincount(component, minlength=n_components))]
+        left_out = np.ones(n_components, dtype=bool)
+        for c, faces in self.component_faces.items():
+            if c >= n_components or starts[c] == starts[c + 1]:
+                continue
+            left_out[c] = False
+            members = order[starts[c]:starts[c + 1]]
+            if members[-1] - members[0] == len(members) - 1:
+                members = slice(members[0], members[-1] + 1)  # contiguous: views instead of copies
+            nearest[members] = faces.start + _nearest(cKDTree(centroids[faces]), points[members])
+        elsewhere = left_out[component]
+        if elsewhere.any():
+            nearest[elsewhere] = _nearest(cKDTree(centroids), points[elsewhere])
+        return nearest
 
 
 def _nearest(tree: cKDTree, points: np.ndarray) -> np.ndarray:
@@ -143,10 +187,33 @@ _RUN = 16
 _RUN_MARGIN = 0.45
 
 
-def _mean_edge_length(mesh: Mesh) -> float:
+def mean_edge_length(mesh: Mesh) -> float:
+    """Mean length of the mesh's triangle edges (each interior edge counted twice)."""
     V, F = mesh.vertices, mesh.faces
     lengths = np.linalg.norm(V[F] - V[np.roll(F, 1, axis=1)], axis=2)
     return float(lengths.mean())
+
+
+def proxy_problems(proxy: Mesh, params: Params) -> list[AffinityProblem]:
+    """The candidate affinity problems of a proxy (its distances are exact up to float32 rounding,
+    with fewer Dijkstra sources)."""
+    return prepare_affinities(proxy, **params.affinity_options(), advice=PROXY_ADVICE, exact_distances=False)
+
+
+def factorize_proxy(problems: Sequence[AffinityProblem], k: int | str, params: Params,
+                    timer: Timer) -> tuple[int, AffinityProblem, Factorization, np.ndarray]:
+    """Choose k and factorise the proxy's problems: ``(k, problem, factors, proxy_labels)``, the
+    best problem and its factors, and its argmax labels with small fragments absorbed."""
+    with timer.stage("choose_k"):
+        k = resolve_k(problems[0], k)
+
+    def proxy_labels_of(problem, factors):
+        return absorb_fragments(argmax_labels(factors.memberships), problem.mesh, problem.graph,
+                                params.min_region_fraction)
+
+    with timer.stage(params.method):
+        problem, factors, proxy_labels = best_factorization(problems, k, params, proxy_labels_of)
+    return k, problem, factors, proxy_labels
 
 
 def segment_with_proxy(mesh: Mesh, graph: DualGraph, proxy: Proxy, problems: Sequence[AffinityProblem], k: int | str,
@@ -173,15 +240,7 @@ def segment_with_proxy(mesh: Mesh, graph: DualGraph, proxy: Proxy, problems: Seq
     Segmentation
     """
     timer = Timer()
-    with timer.stage("choose_k"):
-        k = resolve_k(problems[0], k)
-
-    def proxy_labels_of(problem, factors):
-        return absorb_fragments(argmax_labels(factors.memberships), problem.mesh, problem.graph,
-                                params.min_region_fraction)
-
-    with timer.stage(params.method):
-        problem, factors, proxy_labels = best_factorization(problems, k, params, proxy_labels_of)
+    k, problem, factors, proxy_labels = factorize_proxy(problems, k, params, timer)
     with timer.stage("projection"):
         labels = proxy_labels[proxy.nearest]
         memberships = factors.memberships[:, proxy.nearest]

@@ -21,10 +21,14 @@ from typing import Any
 
 import numpy as np
 
+from .colors import colors_of
+from .errors import ParameterError
 from .fileio import atomic_open, check_output_directory, make_directory, remove_on_commit, staged_outputs
 from .formats import (OUTPUT_EXTENSIONS, label_width, labelled_faces, seg, segment_name, write_labelled_mesh,
                       write_mesh, written_by_multinmf)
+from .formats.ply import write_ply_stream
 from .mesh import Mesh
+from .outofcore import BLOCK_FACES, FileMesh
 from .render import caption_text, render_png
 
 
@@ -209,6 +213,52 @@ def write_outputs(outputs: OutputSet, mesh: Mesh, result: Any, extra: dict[str, 
                    caption=caption_text(mesh, result.labels, result.n_segments))
     if outputs.split_dir is not None:
         write_segment_meshes(outputs.split_dir, mesh, result.labels, Path(outputs.ply).stem, Path(outputs.ply).suffix)
+    return _summary(outputs, result, extra, load_seconds, start)
+
+
+def write_streamed_outputs(outputs: OutputSet, mesh: FileMesh, result: Any, extra: dict[str, Any],
+                           load_seconds: float) -> dict[str, Any]:
+    """:func:`write_outputs` of a mesh segmented out of core: the labelled PLY and the ``.seg``
+    written a block of faces at a time, the faces read again from the mesh's file.
+
+    Parameters
+    ----------
+    outputs : OutputSet
+        Its ``ply`` a PLY path; no memberships, picture or parts (:func:`check_streamed_outputs`).
+    mesh : FileMesh
+    result : Segmentation
+        One label per face of the file.
+    extra, load_seconds
+        As for :func:`write_outputs`.
+    """
+    start = time.perf_counter()
+    labels = result.labels
+    vertices = np.ldexp(mesh.vertices, -mesh.exponent) if mesh.exponent else mesh.vertices
+    blocks = ((faces, colors_of(labels[first:first + len(faces)]), labels[first:first + len(faces)])
+              for first, faces in mesh.blocks(welded=False))
+    write_ply_stream(outputs.ply, vertices, mesh.n_faces, blocks)
+    if outputs.seg is not None:
+        seg.write_seg_stream(outputs.seg, (labels[first:first + BLOCK_FACES]
+                                           for first in range(0, len(labels), BLOCK_FACES)))
+    return _summary(outputs, result, extra, load_seconds, start)
+
+
+def check_streamed_outputs(outputs: OutputSet, html: Path | None) -> None:
+    """Refuse the outputs a mesh segmented out of core does not get: a non-PLY mesh, memberships,
+    pictures, parts and pages (each would hold the whole mesh in memory)."""
+    if Path(outputs.ply).suffix.lower() != ".ply":
+        raise ParameterError(f"{outputs.ply}: out of core, the labelled mesh is written as .ply only")
+    given = [flag for flag, value in (("--memberships", outputs.memberships), ("--png", outputs.png),
+                                      ("--split-dir", outputs.split_dir), ("--html", html)) if value is not None]
+    if given:
+        raise ParameterError(f"{', '.join(given)}: not available out of core (the mesh is over what fits "
+                             "in --max-memory)")
+
+
+def _summary(outputs: OutputSet, result: Any, extra: dict[str, Any], load_seconds: float,
+             start: float) -> dict[str, Any]:
+    """The JSON summary of written ``outputs`` (written too when ``outputs.json`` is given);
+    ``start`` is when the writing began."""
     summary = {**result.summary(), **extra, "outputs": outputs.describe()}
     summary["timings"] = {"load": round(load_seconds, 4), **summary["timings"],
                           "write": round(time.perf_counter() - start, 4)}

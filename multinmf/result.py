@@ -21,8 +21,9 @@ class Segmentation:
     ----------
     labels : (n_source_faces,) int64 array
         Region of every face of the input (file faces, in file order), 0 = largest region.
-    memberships : (k, n_source_faces) float32 array
-        Soft memberships (normalised columns of H); each column sums to 1.
+    memberships : (k, n_source_faces) float32 array or None
+        Soft memberships (normalised columns of H); each column sums to 1. None for a mesh
+        segmented out of core (:mod:`multinmf.outofcore`).
     basis : (n, k) float32 array or None
         The NMF basis W of the factorised matrix (the proxy's, at ``multires``).
     objective : (n_iter + 1,) float64 array
@@ -92,6 +93,15 @@ def make_segmentation(mesh: Mesh, labels: np.ndarray, factors: Factorization, k:
     info : dict, optional
     """
     memberships = factors.memberships if memberships is None else memberships
+    return labelled_segmentation(mesh.to_source(labels), factors, k, timings, params,
+                                 np.ascontiguousarray(mesh.to_source(memberships.T).T), info)
+
+
+def labelled_segmentation(labels: np.ndarray, factors: Factorization, k: int, timings: dict[str, float],
+                          params: Params, memberships: np.ndarray | None = None,
+                          info: dict | None = None) -> Segmentation:
+    """:func:`make_segmentation` of labels already per file face (``memberships`` None out of
+    core, where k floats per face would not fit)."""
     n_regions = int(labels.max()) + 1
     shortfall = fewer_regions_reason(n_regions, k, factors.memberships, params.min_region_fraction)
     info = {**(info or {}), **({"fewer_regions": shortfall} if shortfall else {})}
@@ -100,8 +110,8 @@ def make_segmentation(mesh: Mesh, labels: np.ndarray, factors: Factorization, k:
     if n_regions > k:
         info["more_regions"] = more_regions_reason(n_regions, k, factors.component_ranks)
     return Segmentation(
-        labels=mesh.to_source(labels),
-        memberships=np.ascontiguousarray(mesh.to_source(memberships.T).T),
+        labels=labels,
+        memberships=memberships,
         basis=factors.basis,
         objective=np.asarray(factors.objective, dtype=np.float64),
         n_iter=int(factors.n_iter),

@@ -70,8 +70,7 @@ def test_cell_merging_keeps_parts_apart_where_they_overlap(starfish):
     V, F = starfish
     vertices, faces = np.vstack([V, V]), np.vstack([F, F + len(V)])  # two copies in one place
     part = np.repeat([0, 1], len(F))
-    merged_V, merged_F, source = dec._merge_cells(vertices, faces, part, 2000)
-    part_of_face = part[source]
+    merged_V, merged_F, part_of_face = dec._merge_cells(vertices, lambda: iter([(faces, part)]), len(faces), 2000)
     assert set(part_of_face.tolist()) == {0, 1}
     assert not set(merged_F[part_of_face == 0].ravel().tolist()) & set(merged_F[part_of_face == 1].ravel().tolist())
 

@@ -1,80 +1,34 @@
-"""PLY files: the header parser, the ASCII and binary readers, and the binary writer (colour and
-``label`` per face)."""
+"""PLY files: the ASCII and binary readers, and :class:`BinaryPly`, which reads a binary PLY of
+triangles a block of faces at a time (out of core).
+
+The header, its elements and the records of binary elements are :mod:`._ply_header`'s; the binary
+writer (colour and ``label`` per face), :func:`write_ply` and its block-by-block twin
+:func:`write_ply_stream`, is :mod:`._ply_writer`'s, re-exported here."""
 
 from __future__ import annotations
 
 import os
 import struct
-from dataclasses import dataclass
-from typing import IO
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import IO, Iterator
 
 import numpy as np
 
 from ..errors import MeshError
-from ..fileio import atomic_open
 from ..mesh import non_integer
 from ._extent import CHUNK_BYTES, check_trailing, data_end
+from ._ply_header import (PlyElement, byte_order, declared_elements, face_list_property, mesh_elements,
+                          min_record_bytes, parse_ply_header, scalar_record, triangle_record)
+from ._ply_writer import BLOCK_RECORDS, SIGNATURE, write_ply, write_ply_stream
 from ._polygons import MAX_HEADER_BYTES, group_polygons, tokens_as_numbers, uniform_faces
-from ._writing import MARKER, fits_float32
+
+__all__ = ["SIGNATURE", "BinaryPly", "declared_counts", "ply_face_count", "read_face_labels", "read_ply",
+           "write_ply", "write_ply_stream"]
 
 #: struct's byte order character per numpy byte order (``|`` for one-byte types).
 _STRUCT_ORDER = {"<": "<", ">": ">", "=": "=", "|": "<"}
-
-_PLY_TYPES = {
-    "char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1",
-    "short": "i2", "int16": "i2", "ushort": "u2", "uint16": "u2",
-    "int": "i4", "int32": "i4", "uint": "u4", "uint32": "u4",
-    "float": "f4", "float32": "f4", "double": "f8", "float64": "f8",
-}
-
-
-@dataclass
-class _PlyElement:
-    name: str
-    count: int
-    properties: list[tuple[str, str, str | None]]  # (name, value type, list count type or None)
-
-
-def _ply_type(token: str, name: str) -> str:
-    try:
-        return _PLY_TYPES[token]
-    except KeyError:
-        raise MeshError(f"{name}: unknown PLY property type {token!r}") from None
-
-
-def _parse_ply_header(data: bytes, name: str) -> tuple[str, list[_PlyElement], int]:
-    end = data.find(b"end_header", 0, MAX_HEADER_BYTES)
-    if not data.startswith(b"ply") or end < 0:
-        raise MeshError(f"{name}: not a PLY file (missing 'ply' magic or 'end_header')")
-    newline = data.find(b"\n", end)
-    if newline < 0:
-        raise MeshError(f"{name}: truncated file: nothing after 'end_header'")
-    body_start = newline + 1
-    fmt, elements = None, []
-    for raw in data[:end].decode("ascii", errors="replace").splitlines()[1:]:
-        tokens = raw.split()
-        if not tokens or tokens[0] in ("comment", "obj_info"):
-            continue
-        try:
-            if tokens[0] == "format":
-                fmt = tokens[1]
-            elif tokens[0] == "element":
-                elements.append(_PlyElement(tokens[1], int(tokens[2]), []))
-            elif tokens[0] == "property" and elements:
-                if tokens[1] == "list":
-                    elements[-1].properties.append(
-                        (tokens[4], _ply_type(tokens[3], name), _ply_type(tokens[2], name)))
-                else:
-                    elements[-1].properties.append((tokens[2], _ply_type(tokens[1], name), None))
-        except MeshError:
-            raise
-        except (IndexError, ValueError):
-            raise MeshError(f"{name}: malformed PLY header line {raw.strip()[:60]!r}") from None
-    if fmt not in ("ascii", "binary_little_endian", "binary_big_endian"):
-        raise MeshError(f"{name}: unknown PLY format {fmt!r}")
-    if any(e.count < 0 for e in elements):
-        raise MeshError(f"{name}: negative element count in the PLY header")
-    return fmt, elements, body_start
 
 
 def ply_face_count(path: str | os.PathLike) -> int | None:
@@ -86,7 +40,7 @@ def ply_face_count(path: str | os.PathLike) -> int | None:
     try:
         with open(path, "rb") as handle:
             head = handle.read(MAX_HEADER_BYTES)
-        _, elements, _ = _parse_ply_header(head, str(path))
+        _, elements, _ = parse_ply_header(head, str(path))
     except (OSError, MeshError):
         return None
     by_name = {e.name: e for e in elements}
@@ -95,26 +49,12 @@ def ply_face_count(path: str | os.PathLike) -> int | None:
 
 def declared_counts(head: bytes, handle: IO[bytes], size: int, name: str) -> tuple[int, int, int]:
     """``(vertices, faces, minimum file size)`` declared by a PLY header."""
-    fmt, elements, body_start = _parse_ply_header(head, name)
+    fmt, elements, body_start = parse_ply_header(head, name)
     by_name = {e.name: e for e in elements}
     n_vertices = by_name["vertex"].count if "vertex" in by_name else 0
     n_faces = by_name["face"].count if "face" in by_name else 0
-    body = sum(_min_record_bytes(e, fmt) * e.count for e in elements)
+    body = sum(min_record_bytes(e, fmt) * e.count for e in elements)
     return n_vertices, n_faces, body_start + body - (fmt == "ascii" and body > 0)
-
-
-def _min_record_bytes(element: _PlyElement, fmt: str) -> int:
-    """Fewest bytes one record of ``element`` can take."""
-    total = 0
-    for prop, value_type, count_type in element.properties:
-        is_face_list = element.name == "face" and prop in ("vertex_indices", "vertex_index")
-        if fmt == "ascii":
-            total += 8 if is_face_list else 2  # "3 0 0 0 " or "0 "
-        elif count_type is None:
-            total += np.dtype(value_type).itemsize
-        else:
-            total += np.dtype(count_type).itemsize + (3 * np.dtype(value_type).itemsize if is_face_list else 0)
-    return total
 
 
 def read_ply(head: bytes, handle: IO[bytes], size: int, name: str) -> tuple[np.ndarray, list]:
@@ -123,24 +63,16 @@ def read_ply(head: bytes, handle: IO[bytes], size: int, name: str) -> tuple[np.n
     Only the declared elements are read; after them only blank bytes may follow
     (:func:`._extent.check_trailing`).
     """
-    fmt, elements, offset = _parse_ply_header(head, name)
-    by_name = {e.name: e for e in elements}
-    if "vertex" not in by_name:
-        raise MeshError(f"{name}: PLY file has no vertex element")
-    if not {"x", "y", "z"} <= {p[0] for p in by_name["vertex"].properties}:
-        raise MeshError(f"{name}: PLY vertices lack x, y, z")
-    if "face" not in by_name or by_name["face"].count == 0:
-        if "tristrips" in by_name:
-            raise MeshError(f"{name}: PLY triangle strips are not supported; store faces instead")
-        raise MeshError(f"{name}: the file has no faces (a point cloud?)")
-    declared = " and ".join(f"{e.count} {e.name}" for e in elements) + " elements"
+    fmt, elements, offset = parse_ply_header(head, name)
+    mesh_elements(elements, name)
+    declared = declared_elements(elements)
     if fmt == "ascii":
         end = data_end(handle, offset, sum(e.count for e in elements), name)
         check_trailing(handle, end, size, name, declared)
         handle.seek(offset)
         parsed = _read_ply_ascii(handle.read(end - offset), elements, name)
     else:
-        order = "<" if fmt.endswith("little_endian") else ">"
+        order = byte_order(fmt)
         parsed, end = _read_ply_binary(handle, offset, size, elements, order, name)
         check_trailing(handle, end, size, name, declared)
     vertex = parsed["vertex"]
@@ -150,14 +82,7 @@ def read_ply(head: bytes, handle: IO[bytes], size: int, name: str) -> tuple[np.n
     return vertices, parsed["face"]
 
 
-def _face_list_property(element: _PlyElement, name: str) -> int:
-    for i, (prop, _, count_type) in enumerate(element.properties):
-        if count_type is not None and prop in ("vertex_indices", "vertex_index"):
-            return i
-    raise MeshError(f"{name}: PLY faces lack a 'vertex_indices' list")
-
-
-def _read_ply_ascii(body: bytes, elements: list[_PlyElement], name: str) -> dict:
+def _read_ply_ascii(body: bytes, elements: list[PlyElement], name: str) -> dict:
     text = body.decode("ascii", errors="replace")
     fast = _read_ply_ascii_fast(text, elements, name)
     if fast is not None:
@@ -177,7 +102,7 @@ def _read_ply_ascii(body: bytes, elements: list[_PlyElement], name: str) -> dict
             table = np.array([[r[cols[a]] for a in "xyz"] for r in block], dtype=np.float64).reshape(-1, 3)
             out["vertex"] = {a: table[:, i].reshape(-1) for i, a in enumerate("xyz")}
         elif element.name == "face":
-            if _face_list_property(element, name) != 0:
+            if face_list_property(element, name) != 0:
                 raise MeshError(f"{name}: PLY face lists must come first in the face element")
             counts = np.array([int(r[0]) for r in block], dtype=np.int64)
             bad = np.flatnonzero((counts < 0) | (np.array([len(r) for r in block], dtype=np.int64) < counts + 1))
@@ -187,7 +112,7 @@ def _read_ply_ascii(body: bytes, elements: list[_PlyElement], name: str) -> dict
     return out
 
 
-def _read_ply_ascii_fast(text: str, elements: list[_PlyElement], name: str) -> dict | None:
+def _read_ply_ascii_fast(text: str, elements: list[PlyElement], name: str) -> dict | None:
     """ASCII PLY whose faces all have one size, parsed by numpy in one pass (None otherwise)."""
     values = tokens_as_numbers(text)
     if values is None:
@@ -217,7 +142,7 @@ def _read_ply_ascii_fast(text: str, elements: list[_PlyElement], name: str) -> d
     return out
 
 
-def _read_ply_binary(handle: IO[bytes], offset: int, size: int, elements: list[_PlyElement], order: str,
+def _read_ply_binary(handle: IO[bytes], offset: int, size: int, elements: list[PlyElement], order: str,
                      name: str) -> tuple[dict, int]:
     """The declared elements of a binary PLY body starting at byte ``offset`` of a file of ``size``
     bytes, and the offset where they end."""
@@ -226,9 +151,7 @@ def _read_ply_binary(handle: IO[bytes], offset: int, size: int, elements: list[_
         if element.name == "face":
             out["face"], offset = _read_binary_faces(handle, offset, size, element, order, name)
             continue
-        if any(p[2] is not None for p in element.properties):
-            raise MeshError(f"{name}: PLY element {element.name!r} has list properties; not supported")
-        dtype = np.dtype([(p[0], order + p[1]) for p in element.properties])
+        dtype = scalar_record(element, order, name)
         n_bytes = dtype.itemsize * element.count
         if offset + n_bytes > size:
             raise MeshError(
@@ -240,10 +163,10 @@ def _read_ply_binary(handle: IO[bytes], offset: int, size: int, elements: list[_
     return out, offset
 
 
-def _read_binary_faces(handle: IO[bytes], offset: int, size: int, element: _PlyElement, order: str,
+def _read_binary_faces(handle: IO[bytes], offset: int, size: int, element: PlyElement, order: str,
                        name: str) -> tuple[list, int]:
     """Faces of a binary PLY and where they end: a fast path when every face has the same vertex count."""
-    list_index = _face_list_property(element, name)
+    list_index = face_list_property(element, name)
     if list_index != 0:
         raise MeshError(f"{name}: PLY face lists must come first in the face element")
     _, index_type, count_type = element.properties[0]
@@ -323,65 +246,22 @@ def _read_at(handle: IO[bytes], offset: int, n_bytes: int, name: str, needed: in
     return data
 
 
-def _integer_indices(indices: np.ndarray, name: str, counts: np.ndarray | None = None) -> np.ndarray:
+def _integer_indices(indices: np.ndarray, name: str, counts: np.ndarray | None = None,
+                     first_face: int = 0) -> np.ndarray:
     """``indices`` as integers: stored integers as they are (no copy; :func:`._polygons.from_polygons`
     makes them int64), stored floats as int64, refusing those that are not integers (never truncated).
 
-    ``indices`` holds one row per face, or, with ``counts`` (corners per face), all faces' indices in one row.
+    ``indices`` holds one row per face, or, with ``counts`` (corners per face), all faces' indices in one row;
+    the message numbers its first face ``first_face``.
     """
     bad = non_integer(indices).reshape(-1) if indices.dtype.kind == "f" else None
     if bad is not None and bad.any():
         first = int(np.argmax(bad))
-        face = first // indices.shape[1] if counts is None else int(np.searchsorted(np.cumsum(counts), first, "right"))
+        face = first_face + (first // indices.shape[1] if counts is None else
+                             int(np.searchsorted(np.cumsum(counts), first, "right")))
         raise MeshError(f"{name}: face {face} has a vertex index that is not an integer "
                         f"({float(indices.reshape(-1)[first])!r})")
     return indices if bad is None else indices.astype(np.int64)
-
-
-#: How every PLY written by :func:`write_ply` begins.
-SIGNATURE = f"ply\nformat binary_little_endian 1.0\ncomment {MARKER}\n".encode("ascii")
-
-
-def write_ply(path: str | os.PathLike, vertices: np.ndarray, faces: np.ndarray, colors: np.ndarray | None = None,
-              labels: np.ndarray | None = None) -> None:
-    """Binary little-endian PLY of a triangle mesh, with a colour and a label per face when given.
-
-    Parameters
-    ----------
-    path : str or path-like
-        Written atomically (:func:`multinmf.fileio.atomic_open`).
-    vertices : (n, 3) float array
-        Stored as float32, or as float64 where float32 would turn coordinates into infinities or zeros.
-    faces : (m, 3) int array
-    colors : (m, 3) uint8 array, optional
-        ``red green blue`` per face.
-    labels : (m,) int array, optional
-        ``label`` per face.
-    """
-    vertices = np.asarray(vertices, dtype=np.float64)
-    kind, dtype = ("float", "<f4") if fits_float32(vertices) else ("double", "<f8")
-    fields = [("n", "u1"), ("v", "<i4", (3,))]
-    properties = "property list uchar int vertex_indices\n"
-    if colors is not None:
-        fields.append(("rgb", "u1", (3,)))
-        properties += "property uchar red\nproperty uchar green\nproperty uchar blue\n"
-    if labels is not None:
-        fields.append(("label", "<i4"))
-        properties += "property int label\n"
-    header = SIGNATURE.decode("ascii") + (
-        f"element vertex {len(vertices)}\nproperty {kind} x\nproperty {kind} y\nproperty {kind} z\n"
-        f"element face {len(faces)}\n{properties}end_header\n"
-    )
-    table = np.empty(len(faces), dtype=np.dtype(fields))
-    table["n"], table["v"] = 3, faces
-    if colors is not None:
-        table["rgb"] = colors
-    if labels is not None:
-        table["label"] = labels
-    with atomic_open(path, "wb") as handle:
-        handle.write(header.encode("ascii"))
-        handle.write(vertices.astype(dtype).tobytes())
-        handle.write(table.tobytes())
 
 
 def read_face_labels(path: str | os.PathLike) -> np.ndarray | None:
@@ -400,21 +280,18 @@ def read_face_labels(path: str | os.PathLike) -> np.ndarray | None:
         not an integer.
     """
     name = str(path)
-    try:
-        with open(path, "rb") as handle:
-            fmt, elements, offset = _parse_ply_header(handle.read(MAX_HEADER_BYTES), name)
-            faces = next((e for e in elements if e.name == "face"), None)
-            if faces is None or "label" not in [p[0] for p in faces.properties]:
-                return None
-            if fmt == "ascii":
-                raise MeshError(f"{name}: face labels are read from binary PLY files only "
-                                "(as 'multinmf segment' writes them)")
-            order = "<" if fmt.endswith("little_endian") else ">"
-            offset += sum(_scalar_record(e, order, name).itemsize * e.count for e in elements[:elements.index(faces)])
-            records = _triangle_record(faces, order, name)
-            table = np.frombuffer(_read_at(handle, offset, records.itemsize * faces.count, name), records, faces.count)
-    except OSError as err:
-        raise MeshError(f"{name}: cannot read file ({err.strerror or err})") from None
+    with _reading(path) as handle:
+        fmt, elements, offset = parse_ply_header(handle.read(MAX_HEADER_BYTES), name)
+        faces = next((e for e in elements if e.name == "face"), None)
+        if faces is None or "label" not in [p[0] for p in faces.properties]:
+            return None
+        if fmt == "ascii":
+            raise MeshError(f"{name}: face labels are read from binary PLY files only "
+                            "(as 'multinmf segment' writes them)")
+        order = byte_order(fmt)
+        offset += sum(scalar_record(e, order, name).itemsize * e.count for e in elements[:elements.index(faces)])
+        records = triangle_record(faces, order, name)
+        table = np.frombuffer(_read_at(handle, offset, records.itemsize * faces.count, name), records, faces.count)
     if np.any(table["n"] != 3):
         raise MeshError(f"{name}: face {int(np.argmax(table['n'] != 3))} is not a triangle; "
                         "face labels are read from PLY files of triangles only")
@@ -424,17 +301,127 @@ def read_face_labels(path: str | os.PathLike) -> np.ndarray | None:
     return labels.astype(np.int64)
 
 
-def _scalar_record(element: _PlyElement, order: str, name: str) -> np.dtype:
-    """The record of a binary PLY element without list properties."""
-    if any(p[2] is not None for p in element.properties):
-        raise MeshError(f"{name}: PLY element {element.name!r} has list properties; not supported")
-    return np.dtype([(p[0], order + p[1]) for p in element.properties])
+@contextmanager
+def _reading(path: str | os.PathLike) -> Iterator[IO[bytes]]:
+    """``path`` opened for binary reading; an OSError in the block becomes a MeshError naming the file."""
+    try:
+        with open(path, "rb") as handle:
+            yield handle
+    except OSError as err:
+        raise MeshError(f"{path}: cannot read file ({err.strerror or err})") from None
 
 
-def _triangle_record(faces: _PlyElement, order: str, name: str) -> np.dtype:
-    """The record of a binary PLY face element whose faces are triangles: ``n``, ``i`` (3,), then
-    the face's scalar properties by name."""
-    (_, index_type, count_type), rest = faces.properties[0], faces.properties[1:]
-    if _face_list_property(faces, name) != 0 or any(p[2] is not None for p in rest):
-        raise MeshError(f"{name}: PLY face lists must come first in the face element, and only one")
-    return np.dtype([("n", order + count_type), ("i", order + index_type, (3,))] + [(p[0], order + p[1]) for p in rest])
+@dataclass(frozen=True)
+class BinaryPly:
+    """A binary PLY file of triangles, read a block of faces at a time: memory follows the block, not
+    the file (files are read, never memory-mapped, so that no page of them stays resident).
+
+    Attributes
+    ----------
+    path : Path
+    n_vertices, n_faces : int
+        As the header declares them.
+    """
+
+    path: Path
+    n_vertices: int
+    n_faces: int
+    _vertex_offset: int = field(repr=False)  # file offset of the first vertex record
+    _vertex_record: np.dtype = field(repr=False)  # :func:`scalar_record`
+    _face_offset: int = field(repr=False)
+    _face_record: np.dtype = field(repr=False)  # :func:`triangle_record`
+
+    @classmethod
+    def open(cls, path: str | os.PathLike) -> BinaryPly:
+        """Read the header of ``path``; nothing of its body.
+
+        Raises
+        ------
+        MeshError
+            The file cannot be read, is not a PLY file or is ASCII PLY, lacks vertices with x, y, z
+            or faces, has records of varying size (a face list after other face properties, other
+            list properties), or is shorter than its header declares.
+        """
+        name = str(path)
+        with _reading(path) as handle:
+            size = os.fstat(handle.fileno()).st_size
+            fmt, elements, offset = parse_ply_header(handle.read(MAX_HEADER_BYTES), name)
+        if fmt == "ascii":
+            raise MeshError(f"{name}: out-of-core reading needs binary PLY, and this file is ASCII PLY")
+        by_name = mesh_elements(elements, name)
+        order = byte_order(fmt)
+        layout = {}
+        for element in elements:
+            record = (triangle_record if element.name == "face" else scalar_record)(element, order, name)
+            layout[element.name] = offset, record
+            offset += record.itemsize * element.count
+        if offset > size:
+            raise MeshError(f"{name}: truncated file: the header declares {declared_elements(elements)}, which "
+                            f"need {offset} bytes (as triangles), but the file has {size}")
+        return cls(Path(path), by_name["vertex"].count, by_name["face"].count, *layout["vertex"], *layout["face"])
+
+    def read_vertices(self) -> np.ndarray:
+        """(n_vertices, 3) float64 positions, read ``BLOCK_RECORDS`` records at a time.
+
+        Raises
+        ------
+        MeshError
+            The file cannot be read or ends early, or a coordinate is NaN or infinite.
+        """
+        vertices = np.empty((self.n_vertices, 3))
+        n_bad = first_bad = 0
+        with _reading(self.path) as handle:
+            for start in range(0, self.n_vertices, BLOCK_RECORDS):
+                stop = min(start + BLOCK_RECORDS, self.n_vertices)
+                table = self._records(handle, self._vertex_offset, self._vertex_record, start, stop)
+                for k, axis in enumerate("xyz"):
+                    vertices[start:stop, k] = table[axis]
+                bad = ~np.isfinite(vertices[start:stop]).all(axis=1)
+                if bad.any() and not n_bad:
+                    first_bad = start + int(np.argmax(bad))
+                n_bad += int(np.count_nonzero(bad))
+        if n_bad:
+            many = "vertices have" if n_bad > 1 else "vertex has"
+            raise MeshError(f"{self.path}: {n_bad} {many} NaN or infinite coordinates "
+                            f"(the first is vertex {first_bad})")
+        return vertices
+
+    def faces(self, start: int, stop: int) -> np.ndarray:
+        """(stop - start, 3) int64 vertex indices of faces ``start`` to ``stop`` (excluded).
+
+        Raises
+        ------
+        MeshError
+            The file cannot be read or ends early, or one of these faces is not a triangle, has an
+            index that is not an integer or not in ``[0, n_vertices)``; the message numbers the face
+            in the file.
+        """
+        if not 0 <= start <= stop <= self.n_faces:
+            raise ValueError(f"{self.path}: faces [{start}, {stop}) are not among its {self.n_faces}")
+        name = str(self.path)
+        with _reading(self.path) as handle:
+            table = self._records(handle, self._face_offset, self._face_record, start, stop)
+        not_triangle = table["n"] != 3
+        if not_triangle.any():
+            raise MeshError(f"{name}: face {start + int(np.argmax(not_triangle))} is not a triangle; "
+                            "out-of-core reading needs triangle faces")
+        faces = np.ascontiguousarray(_integer_indices(table["i"], name, first_face=start), dtype=np.int64)
+        if len(faces) and (faces.min() < 0 or faces.max() >= self.n_vertices):
+            outside = (faces < 0) | (faces >= self.n_vertices)
+            first = int(np.argmax(outside.any(axis=1)))
+            raise MeshError(f"{name}: face indices out of range (face {start + first} uses vertex "
+                            f"{int(faces[first][outside[first]][0])}, but the mesh has {self.n_vertices} vertices)")
+        return faces
+
+    def face_blocks(self, block_faces: int = BLOCK_RECORDS) -> Iterator[tuple[int, np.ndarray]]:
+        """``(start, faces(start, start + block_faces))`` over the whole file, in order (the last block
+        may be shorter)."""
+        if block_faces < 1:
+            raise ValueError(f"block_faces must be positive, got {block_faces}")
+        for start in range(0, self.n_faces, block_faces):
+            yield start, self.faces(start, min(start + block_faces, self.n_faces))
+
+    def _records(self, handle: IO[bytes], offset: int, record: np.dtype, start: int, stop: int) -> np.ndarray:
+        """Records ``start`` to ``stop`` of the element whose first record is at byte ``offset``."""
+        data = _read_at(handle, offset + start * record.itemsize, (stop - start) * record.itemsize, str(self.path))
+        return np.frombuffer(data, record, stop - start)

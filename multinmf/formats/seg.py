@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
+from typing import Iterable
 
 import numpy as np
 
@@ -14,8 +15,19 @@ from ..mesh import Mesh, dense_ids
 
 def write_seg(path: str | os.PathLike, labels: np.ndarray) -> None:
     """Write one integer label per line (the Princeton benchmark's ``.seg`` format)."""
+    write_seg_stream(path, [labels])
+
+
+def write_seg_stream(path: str | os.PathLike, label_blocks: Iterable[np.ndarray]) -> None:
+    """:func:`write_seg` of the labels of consecutive blocks of faces, one block at a time (the same
+    bytes as ``write_seg`` of the blocks concatenated).
+
+    Written atomically (:func:`multinmf.fileio.atomic_open`): an error, also one raised by
+    ``label_blocks``, leaves no file behind.
+    """
     with atomic_open(path, "wb") as handle:
-        handle.write(seg_bytes(labels))
+        for labels in label_blocks:
+            handle.write(seg_bytes(labels))
 
 
 def seg_bytes(labels: np.ndarray) -> bytes:

@@ -1,0 +1,248 @@
+"""Spatial tiles of a mesh read from its file a block at a time, and the refinement of one tile.
+
+A grid of cells, each at least a halo wide, covers the face centroids; a k-d split of the cells'
+face counts makes the tiles (boxes of cells holding at most a given number of faces). A tile's
+faces are its *core*; the faces of the cells next to its cells (in other tiles) are its *halo*,
+so that every computation near the tile's border sees the surface around it. Records of the
+core and halo faces are spooled to files per tile, then turned into one self-contained input
+file per tile (its vertices, faces, global face ids and components), which a worker anywhere
+can read: :func:`refine_tile` projects the proxy's labels, refines the boundaries, and stores
+what the stitching of :mod:`multinmf.outofcore` needs.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Callable, Iterable, Iterator
+
+import numpy as np
+
+from .graph import dual_graph, shared_edge_lengths
+from .labels import crease_patches, distance_from_creases
+from .mesh import Mesh
+from .multires import ProxyLocator
+from .params import Params
+from .progress import bar
+from .refine import refine_boundaries
+
+#: Cells of the tile grid at most (the grid's cells grow beyond the halo width to stay under it).
+MAX_CELLS = 1 << 21
+
+#: Neighbour offsets of a cell (the 26 cells around it).
+_OFFSETS = np.array([(x, y, z) for x in (-1, 0, 1) for y in (-1, 0, 1) for z in (-1, 0, 1) if (x, y, z) != (0, 0, 0)])
+
+
+@dataclass(frozen=True, eq=False)
+class TileGrid:
+    """Cells of side ``cell`` from ``origin``, ``dims`` of them per axis, and the tile of each cell."""
+
+    origin: np.ndarray
+    cell: float
+    dims: np.ndarray
+    tile_of_cell: np.ndarray
+    n_tiles: int
+
+    @classmethod
+    def covering(cls, low: np.ndarray, high: np.ndarray, halo: float) -> TileGrid:
+        """A grid over the box ``[low, high]`` with cells at least ``halo`` wide (one tile for now)."""
+        extent = np.maximum(np.asarray(high, float) - low, 0.0)
+        cell = float(halo) if halo > 0 else float(extent.max()) or 1.0
+        dims = np.maximum(np.ceil(extent / cell).astype(np.int64), 1)
+        while np.prod(dims) > MAX_CELLS:
+            cell *= 1.25
+            dims = np.maximum(np.ceil(extent / cell).astype(np.int64), 1)
+        return cls(np.asarray(low, float), cell, dims, np.zeros(int(np.prod(dims)), np.int32), 1)
+
+    def cells_of(self, points: np.ndarray) -> np.ndarray:
+        """(b,) int64 cell index of each point (clamped into the grid)."""
+        ijk = np.floor((points - self.origin) / self.cell).astype(np.int64)
+        np.clip(ijk, 0, self.dims - 1, out=ijk)
+        return (ijk[:, 0] * self.dims[1] + ijk[:, 1]) * self.dims[2] + ijk[:, 2]
+
+    def split(self, counts: np.ndarray, max_faces: int) -> TileGrid:
+        """Tiles by a k-d split of the cells' face ``counts``: a box is halved (by count, on its
+        longest side) while it and its halo (the cells around it) hold more than ``max_faces``
+        faces and it is more than one cell long."""
+        table = np.zeros(tuple(self.dims + 1), dtype=np.int64)  # summed-area table of the counts
+        table[1:, 1:, 1:] = counts.reshape(tuple(self.dims)).cumsum(0).cumsum(1).cumsum(2)
+        tile_of_cell = np.empty(tuple(self.dims), dtype=np.int32)
+        boxes, n_tiles = [(np.zeros(3, np.int64), self.dims.copy())], 0
+        while boxes:
+            low, high = boxes.pop()
+            with_halo = _box_count(table, np.maximum(low - 1, 0), np.minimum(high + 1, self.dims))
+            axis = int(np.argmax(high - low))
+            if with_halo <= max_faces or high[axis] - low[axis] < 2:
+                tile_of_cell[low[0]:high[0], low[1]:high[1], low[2]:high[2]] = n_tiles
+                n_tiles += 1
+                continue
+            cut = _median_cut(table, low, high, axis, _box_count(table, low, high))
+            upper_low, lower_high = low.copy(), high.copy()
+            upper_low[axis] = lower_high[axis] = cut
+            boxes += [(upper_low, high), (low, lower_high)]
+        return replace(self, tile_of_cell=tile_of_cell.ravel(), n_tiles=n_tiles)
+
+    def halo_tiles(self, occupied: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``(indptr, tiles)``: for every cell, the other tiles that have a cell next to it (CSR),
+        for the cells where ``occupied`` is true."""
+        cells = np.flatnonzero(occupied)
+        ijk = np.stack(np.unravel_index(cells, tuple(self.dims)), axis=1)
+        own = self.tile_of_cell[cells]
+        pairs = []
+        for offset in _OFFSETS:
+            other = ijk + offset
+            inside = np.all((other >= 0) & (other < self.dims), axis=1)
+            index = np.ravel_multi_index(tuple(other[inside].T), tuple(self.dims))
+            tile = self.tile_of_cell[index]
+            foreign = tile != own[inside]
+            pairs.append(cells[inside][foreign] * np.int64(self.n_tiles) + tile[foreign])
+        pairs = np.unique(np.concatenate(pairs))
+        cell, tile = np.divmod(pairs, self.n_tiles)
+        indptr = np.zeros(len(self.tile_of_cell) + 1, dtype=np.int64)
+        np.cumsum(np.bincount(cell, minlength=len(self.tile_of_cell)), out=indptr[1:])
+        return indptr, tile.astype(np.int32)
+
+
+def _box_count(table: np.ndarray, low: np.ndarray, high: np.ndarray) -> int:
+    """Faces in the cells ``[low, high)`` from the summed-area ``table``."""
+    (a, b, c), (x, y, z) = low, high
+    return int(table[x, y, z] - table[a, y, z] - table[x, b, z] - table[x, y, c]
+               + table[a, b, z] + table[a, y, c] + table[x, b, c] - table[a, b, c])
+
+
+def _median_cut(table: np.ndarray, low: np.ndarray, high: np.ndarray, axis: int, total: int) -> int:
+    """The plane along ``axis`` inside ``(low, high)`` that splits the box's faces most evenly."""
+    planes = np.arange(low[axis] + 1, high[axis])
+    below = []
+    for plane in planes:
+        top = high.copy()
+        top[axis] = plane
+        below.append(_box_count(table, low, top))
+    return int(planes[np.argmin(np.abs(2 * np.asarray(below) - total))])
+
+
+def spool_record(n_vertices: int, n_faces: int) -> np.dtype:
+    """The spool record of a face: its global id and its three (welded) vertices, 32-bit integers
+    when they fit."""
+    index = "<i4" if max(n_vertices, n_faces) < 2**31 else "<i8"
+    return np.dtype([("id", index), ("v", index, (3,))])
+
+
+def spool_tiles(grid: TileGrid, cell_of_face: np.ndarray, face_blocks: Iterable[tuple[int, np.ndarray]],
+                record: np.dtype, directory: Path) -> None:
+    """Append every face's ``record`` to its tile's core file, and to the halo file of each tile
+    next to its cell (``core_T.bin``, ``halo_T.bin`` in ``directory``)."""
+    occupied = np.zeros(len(grid.tile_of_cell), dtype=bool)
+    occupied[cell_of_face] = True
+    indptr, halo_tile = grid.halo_tiles(occupied)
+    files = {}
+    try:
+        for start, faces in face_blocks:
+            cells = cell_of_face[start:start + len(faces)]
+            records = np.empty(len(faces), dtype=record)
+            records["id"], records["v"] = np.arange(start, start + len(faces)), faces
+            _append(files, directory, "core", grid.tile_of_cell[cells], records)
+            n_halo = indptr[cells + 1] - indptr[cells]
+            face = np.repeat(np.arange(len(faces)), n_halo)
+            slot = np.arange(len(face)) - np.repeat(np.cumsum(n_halo) - n_halo, n_halo) + np.repeat(indptr[cells], n_halo)
+            _append(files, directory, "halo", halo_tile[slot], records[face])
+    finally:
+        for handle in files.values():
+            handle.close()
+
+
+def _append(files: dict, directory: Path, kind: str, tile: np.ndarray, records: np.ndarray) -> None:
+    """Append ``records`` to the ``kind`` file of their ``tile``s."""
+    order = np.argsort(tile, kind="stable")
+    tiles, starts = np.unique(tile[order], return_index=True)
+    for t, a, b in zip(tiles.tolist(), starts, np.r_[starts[1:], len(order)]):
+        if (kind, t) not in files:
+            files[kind, t] = open(directory / f"{kind}_{t}.bin", "ab")
+        records[order[a:b]].tofile(files[kind, t])
+
+
+def tile_inputs(vertices: np.ndarray, component: np.ndarray, n_tiles: int, record: np.dtype,
+                directory: Path) -> Iterator[Path]:
+    """Turn each tile's spooled records into its input file ``tile_T.npz``: ``vertices`` (float64,
+    the tile's own), ``faces`` (local), ``ids`` (global face ids, the core first), ``n_core`` and
+    ``component`` (of each face). Tiles without core faces are skipped; spools are removed."""
+    used = np.zeros(len(vertices), dtype=bool)
+    local = np.zeros(len(vertices), dtype=np.int32 if len(vertices) < 2**31 else np.int64)
+    for t in range(n_tiles):
+        core_path, halo_path = directory / f"core_{t}.bin", directory / f"halo_{t}.bin"
+        if not core_path.exists():
+            continue
+        core = np.fromfile(core_path, dtype=record)
+        halo = np.fromfile(halo_path, dtype=record) if halo_path.exists() else core[:0]
+        records = np.concatenate([core, halo])
+        del halo
+        corners = records["v"]
+        used[corners] = True  # the tile's vertices in order, without sorting its corners
+        tile_vertices = np.flatnonzero(used)
+        used[tile_vertices] = False
+        local[tile_vertices] = np.arange(len(tile_vertices))
+        path = directory / f"tile_{t}.npz"
+        np.savez(path, vertices=np.asarray(vertices[tile_vertices], dtype=np.float64), faces=local[corners],
+                 ids=records["id"], n_core=len(core), component=component[corners[:, 0]])
+        os.remove(core_path)
+        if halo_path.exists():
+            os.remove(halo_path)
+        yield path
+
+
+@dataclass(frozen=True, eq=False)
+class TileJob:
+    """What every tile's refinement shares: the proxy, its segmentation, and the parameters."""
+
+    locator: ProxyLocator
+    proxy_labels: np.ndarray
+    memberships: np.ndarray
+    edge_length: float
+    k: int
+    params: Params
+
+
+def refine_tile(path: str | os.PathLike, job: TileJob) -> str:
+    """Project, refine and prepare the stitching of one tile; returns the path of its result.
+
+    The result file (``tile_T_kK.npz`` beside the input) holds, for the core faces, the refined
+    ``labels``, ``areas`` and ``far`` (further than the crease reach from a crease); for every face
+    of the tile its crease ``patch`` (local ids; ``far`` and ``patch`` only when creases are
+    snapped to); and the tile's dual-graph ``pairs`` with their shared edge ``lengths``.
+    """
+    data = np.load(path)
+    mesh = Mesh(data["vertices"], data["faces"], np.arange(len(data["faces"])), len(data["faces"]), str(path))
+    graph = dual_graph(mesh)
+    nearest = job.locator.nearest(mesh.face_centroids, data["component"])
+    labels, memberships = job.proxy_labels[nearest], job.memberships[:, nearest]
+    if job.params.refine and job.k > 1:
+        labels, memberships, _ = refine_boundaries(mesh, graph, labels, memberships, job.edge_length, job.params)
+    n_core = int(data["n_core"])
+    patch, far = np.zeros(0, np.int32), np.zeros(0, bool)
+    if job.params.snap_creases:
+        reach = job.params.band_width * job.edge_length
+        _, patch, smooth = crease_patches(mesh, graph)
+        far = distance_from_creases(mesh, graph, smooth, reach)[:n_core] > reach
+    result = Path(path).with_name(f"{Path(path).stem}_k{job.k}.npz")
+    np.savez(result, labels=labels[:n_core].astype(np.int32), n_core=n_core, areas=mesh.face_areas[:n_core],
+             far=far, patch=patch.astype(np.int32), pairs=graph.pairs.astype(np.int32),
+             lengths=shared_edge_lengths(mesh, graph), ids=data["ids"])
+    return str(result)
+
+
+def map_tiles(map_function: Callable, paths: list[Path], job: TileJob, progress: bool = False) -> list[str]:
+    """:func:`refine_tile` of every tile input through ``map_function`` (``map`` or a Dask engine),
+    with a progress bar over the tiles."""
+    results = map_function(_RefineTile(job), [str(p) for p in paths])
+    return list(bar(results, total=len(paths), desc="tiles", enabled=progress, unit="tile"))
+
+
+@dataclass(frozen=True)
+class _RefineTile:
+    """:func:`refine_tile` with its job bound, picklable for Dask workers."""
+
+    job: TileJob
+
+    def __call__(self, path: str) -> str:
+        return refine_tile(path, self.job)
