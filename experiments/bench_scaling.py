@@ -493,7 +493,7 @@ def targets(rows: dict[str, dict[str, Summary]], results: list[dict]) -> list[li
         table.append(["log-log slope of wall time, 1.1M to 10.65M faces <= 1.05", "–", "–", "not run"])
     optional = {
         "big42m": lambda: check("big42m", "42.6M faces (issue 18), default options: <= 600 s, "
-                                          "peak <= 4 GiB × 1.1", 600.0, 4 * GIB * BUDGET_SLACK),
+                                          "peak <= 4 GiB", 600.0, 4 * GIB),
         "horse2m_ooc": lambda: out_of_core_check(
             "horse2m_ooc", "1.55M faces out of core (2GiB, 400,000-face tiles) against in memory: "
                            "Rand index >= 0.99, peak <= 2 GiB × 1.1", 0.99, 2 * GIB * BUDGET_SLACK),

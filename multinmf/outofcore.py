@@ -17,11 +17,12 @@ The passes:
    union-find over the tiles' local ids), then crease snapping, region splitting and merging and
    numbering as :func:`multinmf.labels.snap_to_creases` and :func:`multinmf.labels.finalize_labels`
    do in memory;
-7. **outputs**: written by streaming (:mod:`multinmf.streaming`).
+7. **outputs**: written by streaming (:func:`multinmf.outputs.write_streamed_outputs`).
 
-The main process holds about :data:`MAIN_BYTES_PER_FACE` bytes per face and
-:data:`MAIN_BYTES_PER_VERTEX` per vertex; a tile's refinement takes about :data:`TILE_BYTES_PER_FACE`
-per face of the tile, halo included, and the tiles are sized for the rest of the budget.
+The main process holds about :data:`MAIN_BYTES_PER_VERTEX` bytes per vertex, and
+:data:`STITCH_BYTES_PER_FACE` per face once the tiles are refined; a tile's refinement takes about
+:data:`TILE_BYTES_PER_FACE` per face of the tile, halo included, and the tiles are sized for the rest
+of the budget.
 """
 
 from __future__ import annotations
@@ -34,9 +35,9 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components
 
+from .affinity import AffinityProblem
 from .decimate import decimate_part_blocks
 from .errors import MemoryBudgetError
-from .affinity import AffinityProblem
 from .factorize import Factorization
 from .formats.ply import BinaryPly
 from .labels import MAX_PATCH_FRACTION, merge_region_graph, number_by_area
@@ -54,13 +55,15 @@ BLOCK_FACES = 1 << 20
 #: plus this many proxy edges wide: at 0.5, 0.09 % of the faces of the 1.1M-face bunny differ from
 #: its labels in memory (5 tiles, 1.57 times the faces with the halos); at 2.5, 0.07 % (2.34 times).
 HALO_MARGIN = 0.5
-#: Peak memory of :func:`multinmf.tiles.refine_tile` per face of a tile, core and halo (measured:
-#: 490 bytes for tiles of 2.8M faces of the 10.65M-face mesh, k = 8) ...
-TILE_BYTES_PER_FACE = 520
-#: ... what the main process holds per face (labels and piece ids, when stitching) ...
-MAIN_BYTES_PER_FACE = 12
-#: ... and per vertex (float32 coordinates, weld map and component; float64 files take 12 more) ...
+#: Peak memory of :func:`multinmf.tiles.refine_tile` per face of a tile, core and halo (measured
+#: on the three largest tiles of the 10.65M-face mesh, 2.8M to 3.0M faces each, k = 8: 250 to 313
+#: bytes) ...
+TILE_BYTES_PER_FACE = 340
+#: ... what the main process holds per vertex all along (float32 coordinates, weld map and
+#: component; float64 files take 12 more) ...
 MAIN_BYTES_PER_VERTEX = 20
+#: ... and per face once the tiles are refined (labels and piece ids, when stitching) ...
+STITCH_BYTES_PER_FACE = 12
 #: ... and besides: the interpreter, the libraries, the proxy and its dense matrices ...
 FIXED_BYTES = 300 << 20
 #: ... and each Dask worker process of a local cluster before its tile.
@@ -70,26 +73,29 @@ MIN_TILE_FACES = 100_000
 
 
 def memory_floor(n_vertices: int, n_faces: int, n_workers: int = 1) -> int:
-    """Bytes below which a budget is refused for a mesh of these counts: the main process's
-    arrays and fixed part, and ``n_workers`` tiles of :data:`MIN_TILE_FACES` faces at once."""
-    return _resident(n_vertices, n_faces, n_workers) + n_workers * TILE_BYTES_PER_FACE * MIN_TILE_FACES
+    """Bytes below which a budget is refused for a mesh of these counts: the larger of the main
+    process while ``n_workers`` tiles of :data:`MIN_TILE_FACES` faces are refined and while the
+    tiles are stitched."""
+    refining = _resident(n_vertices, n_workers) + n_workers * TILE_BYTES_PER_FACE * MIN_TILE_FACES
+    return max(refining, _resident(n_vertices, 1) + STITCH_BYTES_PER_FACE * n_faces)
 
 
 def tile_faces(budget: int, n_vertices: int, n_faces: int, n_workers: int = 1) -> int:
     """Faces per tile, halo included, that keep a run within ``budget`` bytes with ``n_workers``
-    tiles refined at once."""
+    tiles refined at once (the stitching's per-face arrays come after the tiles' are freed)."""
     floor = memory_floor(n_vertices, n_faces, n_workers)
     if budget < floor:
         raise MemoryBudgetError(f"a {format_bytes(budget)} budget is below the {format_bytes(floor)} needed out "
                                 f"of core for {n_faces} faces and {n_vertices} vertices"
                                 + (f" with {n_workers} workers" if n_workers > 1 else ""))
-    return (budget - _resident(n_vertices, n_faces, n_workers)) // (n_workers * TILE_BYTES_PER_FACE)
+    return (budget - _resident(n_vertices, n_workers)) // (n_workers * TILE_BYTES_PER_FACE)
 
 
-def _resident(n_vertices: int, n_faces: int, n_workers: int) -> int:
-    """Bytes of a run besides its tiles: the main process, and the workers' when there are several."""
+def _resident(n_vertices: int, n_workers: int) -> int:
+    """Bytes of a run besides its tiles and per-face arrays: the main process, and the workers'
+    when there are several."""
     workers = n_workers * WORKER_BYTES if n_workers > 1 else 0
-    return FIXED_BYTES + MAIN_BYTES_PER_VERTEX * n_vertices + MAIN_BYTES_PER_FACE * n_faces + workers
+    return FIXED_BYTES + MAIN_BYTES_PER_VERTEX * n_vertices + workers
 
 
 @dataclass(frozen=True, eq=False)
@@ -332,11 +338,13 @@ class _TileResult:
 
     def __init__(self, path: str) -> None:
         self.path = Path(path)
-        self.data = np.load(path)
-        self.n_core = int(self.data["n_core"])
+        self.n_core = int(self.read("n_core"))
 
     def read(self, name: str) -> np.ndarray:
-        return self.data[name] if name in self.data.files else np.load(self._extra(name))
+        with np.load(self.path) as data:  # opened per read: no file stays open per tile
+            if name in data.files:
+                return data[name]
+        return np.load(self._extra(name))
 
     def write(self, name: str, values: np.ndarray) -> None:
         np.save(self._extra(name), values)
@@ -356,11 +364,12 @@ def _join(tiles: list[_TileResult], name: str, n_faces: int) -> tuple[np.ndarray
     node = np.empty(n_faces, dtype=index_type)
     for tile, offset in zip(tiles, offsets):
         node[tile.read("ids")[:tile.n_core]] = offset + tile.read(name)[:tile.n_core]
-    a, b = [], []
-    for tile, offset in zip(tiles, offsets):
-        a.append(offset + tile.read(name)[tile.n_core:])
-        b.append(node[tile.read("ids")[tile.n_core:]])
-    n_pieces, root = _components(int(offsets[-1]), np.concatenate(a), np.concatenate(b))
+    joins = []
+    for tile, offset in zip(tiles, offsets):  # few distinct joins per tile: each kept once
+        halo_piece = (offset + tile.read(name)[tile.n_core:]).astype(np.int64)
+        joins.append(np.unique(halo_piece * int(offsets[-1]) + node[tile.read("ids")[tile.n_core:]]))
+    a, b = np.divmod(np.concatenate(joins), int(offsets[-1]))
+    n_pieces, root = _components(int(offsets[-1]), a, b)
     root = root.astype(index_type)
     np.take(root, node, out=node)
     return node, n_pieces, [root[offset:end] for offset, end in zip(offsets[:-1], offsets[1:])]

@@ -147,7 +147,8 @@ class Params:
                                 "lengths")
     patch_faces: int = _integer(600, "largest patch problem of the refinement, in faces", 50)
     max_memory: int | str = _memory(DEFAULT_MAX_MEMORY, "memory budget, e.g. 4GiB or 512MiB (bounds the "
-                                    "dense matrix of the full-resolution method and the face count loaded)")
+                                    "dense matrix of the full-resolution method; a multires mesh over what "
+                                    "fits in memory is segmented out of core, within it)")
     progress: bool = _switch(False, "show progress bars on stderr", flag="--quiet")
 
     def __post_init__(self) -> None:

@@ -157,3 +157,15 @@ def test_the_cli_needs_binary_ply_out_of_core(tmp_path, capsys):
     err = capsys.readouterr().err
     assert code == 2 and str(source) in err and len(err.strip().splitlines()) == 1
     assert not (tmp_path / "o.ply").exists()
+
+
+def test_tiles_on_a_local_dask_cluster_give_the_labels_of_one_process(hand_file, tmp_path):
+    pytest.importorskip("distributed")
+    path, shape = hand_file
+    outputs = {}
+    for name, extra in (("alone", []), ("dask", ["--workers", "2"])):
+        seg = tmp_path / f"{name}.seg"
+        assert main(["segment", str(path), "-k", str(shape.n_parts), "-o", str(tmp_path / f"{name}.ply"),
+                     "--seg", str(seg), "--out-of-core", "--tile-faces", "3000", "--quiet", *extra]) == 0
+        outputs[name] = read_seg(seg)
+    np.testing.assert_array_equal(outputs["dask"], outputs["alone"])
