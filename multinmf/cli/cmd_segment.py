@@ -151,7 +151,7 @@ def _run_out_of_core(args: argparse.Namespace, output_sets: list[OutputSet], par
     run_info = {"input": str(args.input), "input_sha256": _sha256(args.input), "threads": args.threads}
     with (_engine(args, security, log, one_task_per_problem=True) as map_tiles,
           threadpool_limits(limits=args.threads), staged_outputs()):
-        solver = api.OutOfCoreSolver(args.input, tile_dir=args.tile_dir, workers=_engine_workers(args),
+        solver = api.OutOfCoreSolver(args.input, tile_dir=args.tile_dir, workers=_engine_threads(map_tiles),
                                      tile_faces=args.tile_faces, map_tiles=map_tiles, **params)
         load_seconds = solver.run.timer.seconds["load"]
         for result, outputs in zip(solver.segments(args.k), output_sets):
@@ -181,9 +181,11 @@ def _report(result: Any, outputs: OutputSet, log) -> None:
         log(f"warning: k={result.n_segments} gave fewer regions: {result.info['fewer_regions']}")
 
 
-def _engine_workers(args: argparse.Namespace) -> int:
-    """How many problems the chosen engine solves at once (for sizing the tiles)."""
-    return args.workers or (2 if args.scheduler is not None else 1)
+def _engine_threads(map_function: Callable) -> int:
+    """How many problems ``map_function`` solves at once (for sizing the tiles): its cluster's
+    worker threads, or 1 for the built-in ``map``."""
+    client = getattr(map_function, "client", None)
+    return max(1, sum(client.nthreads().values())) if client is not None else 1
 
 
 @contextlib.contextmanager
