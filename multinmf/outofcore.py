@@ -41,7 +41,7 @@ from .errors import MemoryBudgetError
 from .factorize import Factorization
 from .formats.ply import BinaryPly
 from .labels import MAX_PATCH_FRACTION, merge_region_graph, number_by_area
-from .mesh import Mesh, block_geometry, dense_ids, lowest_index_at_position, scale_exponent
+from .mesh import Mesh, block_geometry, blocks, dense_ids, lowest_index_at_position, scale_exponent
 from .multires import ProxyLocator, component_targets, factorize_proxy, mean_edge_length, proxy_problems
 from .params import Params
 from .progress import Timer, progress_bar
@@ -49,12 +49,13 @@ from .result import Segmentation, labelled_segmentation
 from .tiles import TileGrid, TileJob, map_tiles, spool_record, spool_tiles, tile_inputs
 from .validation import format_bytes
 
-#: Faces read per block.
-BLOCK_FACES = 1 << 20
 #: The tile grid's cells, and so the halos, are the refinement band (``band_width`` proxy edges)
 #: plus this many proxy edges wide: at 0.5, 0.09 % of the faces of the 1.1M-face bunny differ from
 #: its labels in memory (5 tiles, 1.57 times the faces with the halos); at 2.5, 0.07 % (2.34 times).
 HALO_MARGIN = 0.5
+#: A halo is one layer of cells as wide as itself, or, where a cell with its halo would hold more
+#: faces than a tile may, up to this many layers of narrower cells.
+MAX_HALO_LAYERS = 4
 #: Peak memory of :func:`multinmf.tiles.refine_tile` per face of a tile, core and halo (measured
 #: on the three largest tiles of the 10.65M-face mesh, 2.8M to 3.0M faces each, k = 8: 250 to 313
 #: bytes) ...
@@ -130,7 +131,7 @@ class FileMesh:
 
     def blocks(self, welded: bool = True) -> Iterator[tuple[int, np.ndarray]]:
         """``(start, faces)`` blocks of the file's triangles, welded (for connectivity) or as stored."""
-        for start, faces in self.source.face_blocks(BLOCK_FACES):
+        for start, faces in self.source.face_blocks():
             yield start, (self.weld[faces] if welded and self.weld is not None else faces)
 
 
@@ -242,11 +243,15 @@ def factorize(run: OutOfCoreRun, k: int | str, params: Params) -> ProxySegmentat
 def build_tiles(run: OutOfCoreRun, params: Params, directory: Path) -> list[Path]:
     """Pass 4: the tile inputs in ``directory`` (which every worker must see)."""
     mesh = run.mesh
-    grid = TileGrid.covering(*run.box, (params.band_width + HALO_MARGIN) * run.edge_length)
-    cell_of_face = np.empty(mesh.n_faces, dtype=np.int32 if len(grid.tile_of_cell) < 2**31 else np.int64)
-    for start, faces in mesh.blocks():
-        cell_of_face[start:start + len(faces)] = grid.cells_of(block_geometry(mesh.vertices, faces)[1])
-    grid = grid.split(np.bincount(cell_of_face, minlength=len(grid.tile_of_cell)), run.max_tile_faces)
+    for layers in range(1, MAX_HALO_LAYERS + 1):
+        grid = TileGrid.covering(*run.box, (params.band_width + HALO_MARGIN) * run.edge_length, layers)
+        cell_of_face = np.empty(mesh.n_faces, dtype=np.int32 if len(grid.tile_of_cell) < 2**31 else np.int64)
+        for start, faces in mesh.blocks():
+            cell_of_face[start:start + len(faces)] = grid.cells_of(block_geometry(mesh.vertices, faces)[1])
+        counts = np.bincount(cell_of_face, minlength=len(grid.tile_of_cell))
+        if grid.largest_cell_with_halo(counts) <= run.max_tile_faces:
+            break
+    grid = grid.split(counts, run.max_tile_faces)
     record = spool_record(len(mesh.vertices), mesh.n_faces)
     spool_tiles(grid, cell_of_face, _progress(mesh, "tiles", params), record, directory)
     del cell_of_face
@@ -398,8 +403,7 @@ def _snap(tiles: list[_TileResult], labels: np.ndarray, k: int, total_area: floa
         return labels
     majority = np.argmax(votes.reshape(n_patches, k), axis=1).astype(np.int32)
     snapped = np.empty_like(labels)
-    for start in range(0, len(labels), BLOCK_FACES):
-        block = slice(start, start + BLOCK_FACES)
+    for block in blocks(len(labels)):
         piece, label = patch[block].astype(np.int64), labels[block]
         sliver = ~reaches_far[piece * k + label] & (label != majority[piece])
         snapped[block] = np.where(sliver, majority[piece], label)

@@ -26,9 +26,9 @@ from .errors import ParameterError
 from .fileio import atomic_open, check_output_directory, make_directory, remove_on_commit, staged_outputs
 from .formats import (OUTPUT_EXTENSIONS, label_width, labelled_faces, seg, segment_name, write_labelled_mesh,
                       write_mesh, written_by_multinmf)
-from .formats.ply import write_ply_stream
+from .formats.ply import BLOCK_RECORDS, write_ply_stream
 from .mesh import Mesh
-from .outofcore import BLOCK_FACES, FileMesh
+from .outofcore import FileMesh
 from .render import caption_text, render_png
 
 
@@ -238,8 +238,8 @@ def write_streamed_outputs(outputs: OutputSet, mesh: FileMesh, result: Any, extr
               for first, faces in mesh.blocks(welded=False))
     write_ply_stream(outputs.ply, vertices, mesh.n_faces, blocks)
     if outputs.seg is not None:
-        seg.write_seg_stream(outputs.seg, (labels[first:first + BLOCK_FACES]
-                                           for first in range(0, len(labels), BLOCK_FACES)))
+        seg.write_seg_stream(outputs.seg, (labels[first:first + BLOCK_RECORDS]
+                                           for first in range(0, len(labels), BLOCK_RECORDS)))
     return _summary(outputs, result, extra, load_seconds, start)
 
 

@@ -31,30 +31,38 @@ from .refine import refine_boundaries
 #: Cells of the tile grid at most (the grid's cells grow beyond the halo width to stay under it).
 MAX_CELLS = 1 << 21
 
-#: Neighbour offsets of a cell (the 26 cells around it).
-_OFFSETS = np.array([(x, y, z) for x in (-1, 0, 1) for y in (-1, 0, 1) for z in (-1, 0, 1) if (x, y, z) != (0, 0, 0)])
-
 
 @dataclass(frozen=True, eq=False)
 class TileGrid:
-    """Cells of side ``cell`` from ``origin``, ``dims`` of them per axis, and the tile of each cell."""
+    """Cells of side ``cell`` from ``origin``, ``dims`` of them per axis, and the tile of each cell;
+    a tile's halo is the ``layers`` layers of cells around it."""
 
     origin: np.ndarray
     cell: float
     dims: np.ndarray
     tile_of_cell: np.ndarray
     n_tiles: int
+    layers: int = 1
 
     @classmethod
-    def covering(cls, low: np.ndarray, high: np.ndarray, halo: float) -> TileGrid:
-        """A grid over the box ``[low, high]`` with cells at least ``halo`` wide (one tile for now)."""
+    def covering(cls, low: np.ndarray, high: np.ndarray, halo: float, layers: int = 1) -> TileGrid:
+        """A grid over the box ``[low, high]`` whose ``layers`` layers of cells are at least ``halo``
+        wide (one tile for now)."""
         extent = np.maximum(np.asarray(high, float) - low, 0.0)
-        cell = float(halo) if halo > 0 else float(extent.max()) or 1.0
+        cell = float(halo) / layers if halo > 0 else float(extent.max()) or 1.0
         dims = np.maximum(np.ceil(extent / cell).astype(np.int64), 1)
         while np.prod(dims) > MAX_CELLS:
             cell *= 1.25
             dims = np.maximum(np.ceil(extent / cell).astype(np.int64), 1)
-        return cls(np.asarray(low, float), cell, dims, np.zeros(int(np.prod(dims)), np.int32), 1)
+        return cls(np.asarray(low, float), cell, dims, np.zeros(int(np.prod(dims)), np.int32), 1, layers)
+
+    def largest_cell_with_halo(self, counts: np.ndarray) -> int:
+        """The most faces a tile of one cell would hold with its halo: a grid whose cells hold more
+        than a tile's faces needs finer cells (more ``layers``)."""
+        table = _summed_area(counts, self.dims)
+        ijk = np.stack(np.unravel_index(np.flatnonzero(counts), tuple(self.dims)), axis=1)
+        low, high = np.maximum(ijk - self.layers, 0), np.minimum(ijk + self.layers + 1, self.dims)
+        return int(_box_counts(table, low, high).max(initial=0))
 
     def cells_of(self, points: np.ndarray) -> np.ndarray:
         """(b,) int64 cell index of each point (clamped into the grid)."""
@@ -68,13 +76,12 @@ class TileGrid:
         it is more than one cell long. Halving the box, not its count, keeps tiles compact: at
         the 10.65M-face mesh's budget the tiles with their halos hold 1.96 times the mesh's
         faces (2.40 when halved at the median count)."""
-        table = np.zeros(tuple(self.dims + 1), dtype=np.int64)  # summed-area table of the counts
-        table[1:, 1:, 1:] = counts.reshape(tuple(self.dims)).cumsum(0).cumsum(1).cumsum(2)
+        table = _summed_area(counts, self.dims)
         tile_of_cell = np.empty(tuple(self.dims), dtype=np.int32)
         boxes, n_tiles = [(np.zeros(3, np.int64), self.dims.copy())], 0
         while boxes:
             low, high = boxes.pop()
-            with_halo = _box_count(table, np.maximum(low - 1, 0), np.minimum(high + 1, self.dims))
+            with_halo = _box_count(table, np.maximum(low - self.layers, 0), np.minimum(high + self.layers, self.dims))
             axis = int(np.argmax(high - low))
             if with_halo <= max_faces or high[axis] - low[axis] < 2:
                 tile_of_cell[low[0]:high[0], low[1]:high[1], low[2]:high[2]] = n_tiles
@@ -93,7 +100,9 @@ class TileGrid:
         ijk = np.stack(np.unravel_index(cells, tuple(self.dims)), axis=1)
         own = self.tile_of_cell[cells]
         pairs = []
-        for offset in _OFFSETS:
+        steps = np.arange(-self.layers, self.layers + 1)
+        offsets = np.stack(np.meshgrid(steps, steps, steps, indexing="ij"), axis=-1).reshape(-1, 3)
+        for offset in offsets[np.any(offsets != 0, axis=1)]:
             other = ijk + offset
             inside = np.all((other >= 0) & (other < self.dims), axis=1)
             index = np.ravel_multi_index(tuple(other[inside].T), tuple(self.dims))
@@ -107,11 +116,23 @@ class TileGrid:
         return indptr, tile.astype(np.int32)
 
 
+def _summed_area(counts: np.ndarray, dims: np.ndarray) -> np.ndarray:
+    """The summed-area table of the per-cell ``counts`` of a grid of ``dims`` cells."""
+    table = np.zeros(tuple(dims + 1), dtype=np.int64)
+    table[1:, 1:, 1:] = counts.reshape(tuple(dims)).cumsum(0).cumsum(1).cumsum(2)
+    return table
+
+
 def _box_count(table: np.ndarray, low: np.ndarray, high: np.ndarray) -> int:
     """Faces in the cells ``[low, high)`` from the summed-area ``table``."""
-    (a, b, c), (x, y, z) = low, high
-    return int(table[x, y, z] - table[a, y, z] - table[x, b, z] - table[x, y, c]
-               + table[a, b, z] + table[a, y, c] + table[x, b, c] - table[a, b, c])
+    return int(_box_counts(table, np.asarray(low)[None], np.asarray(high)[None])[0])
+
+
+def _box_counts(table: np.ndarray, low: np.ndarray, high: np.ndarray) -> np.ndarray:
+    """Faces in each box of cells ``[low[i], high[i])`` ((b, 3) arrays) from the summed-area ``table``."""
+    (a, b, c), (x, y, z) = low.T, high.T
+    return (table[x, y, z] - table[a, y, z] - table[x, b, z] - table[x, y, c]
+            + table[a, b, z] + table[a, y, c] + table[x, b, c] - table[a, b, c])
 
 
 def spool_record(n_vertices: int, n_faces: int) -> np.dtype:

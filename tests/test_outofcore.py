@@ -103,11 +103,11 @@ def test_vertex_components_are_those_of_the_face_graph(n_vertices, n_faces, seed
 
 
 @settings(max_examples=30, deadline=None)
-@given(st.integers(0, 2**31), st.integers(5, 400))
-def test_tiles_hold_at_most_their_faces_and_halos_are_the_neighbouring_cells(seed, max_faces):
+@given(st.integers(0, 2**31), st.integers(5, 400), st.integers(1, 3))
+def test_tiles_hold_at_most_their_faces_and_halos_are_the_neighbouring_cells(seed, max_faces, layers):
     rng = np.random.default_rng(seed)
     points = rng.random((2000, 3)) * [3.0, 1.0, 0.5]
-    grid = TileGrid.covering(points.min(axis=0), points.max(axis=0), 0.1)
+    grid = TileGrid.covering(points.min(axis=0), points.max(axis=0), 0.2, layers)
     cells = grid.cells_of(points)
     counts = np.bincount(cells, minlength=len(grid.tile_of_cell))
     grid = grid.split(counts, max_faces)
@@ -117,9 +117,10 @@ def test_tiles_hold_at_most_their_faces_and_halos_are_the_neighbouring_cells(see
     with_halo = core + np.bincount(halo, weights=n_halo, minlength=grid.n_tiles)
     single_cell = np.bincount(grid.tile_of_cell, minlength=grid.n_tiles) == 1
     assert np.all((with_halo <= max_faces) | single_cell)
+    assert np.all(with_halo[single_cell & (core > 0)] <= grid.largest_cell_with_halo(counts))
     ijk = np.stack(np.unravel_index(np.arange(len(grid.tile_of_cell)), tuple(grid.dims)), axis=1)
     for cell in rng.choice(np.flatnonzero(counts), 20):
-        near = np.all(np.abs(ijk - ijk[cell]) <= 1, axis=1)
+        near = np.all(np.abs(ijk - ijk[cell]) <= layers, axis=1)
         expected = set(grid.tile_of_cell[near].tolist()) - {int(grid.tile_of_cell[cell])}
         assert set(halo[indptr[cell]:indptr[cell + 1]].tolist()) == expected
 
