@@ -35,8 +35,8 @@ from .multires import build_proxy, proxy_problems, segment_with_proxy
 from .outofcore import build_tiles, factorize, prepare, segment_tiles
 from .params import PREPARE, keyword_parameters, make_params, numpydoc_parameters, specs
 from .progress import Timer
-from .validation import parse_bytes
 from .result import Segmentation, make_segmentation
+from .validation import parse_bytes
 
 __all__ = ["OutOfCoreSolver", "SegmentationSolver", "segment", "segment_many", "segment_out_of_core",
            "with_pipeline_keywords"]

@@ -251,8 +251,8 @@ def check_streamed_outputs(outputs: OutputSet, html: Path | None) -> None:
     given = [flag for flag, value in (("--memberships", outputs.memberships), ("--png", outputs.png),
                                       ("--split-dir", outputs.split_dir), ("--html", html)) if value is not None]
     if given:
-        raise ParameterError(f"{', '.join(given)}: not available out of core (the mesh is over what fits "
-                             "in --max-memory)")
+        raise ParameterError(f"{', '.join(given)}: not available out of core (each would hold the whole "
+                             "mesh in memory)")
 
 
 def _summary(outputs: OutputSet, result: Any, extra: dict[str, Any], load_seconds: float,
