@@ -344,17 +344,29 @@ def check_vertices_and_indices(V: np.ndarray, F: np.ndarray, name: str,
     ------
     MeshError
     """
+    check_vertices(V, name)
+    check_indices(F, len(V), name, face_origin)
+
+
+def check_vertices(V: np.ndarray, name: str) -> None:
+    """Refuse non-finite vertex coordinates (:class:`MeshError` naming the first such vertex)."""
     bad = ~np.isfinite(V).all(axis=1)
     if bad.any():
         many = "vertices have" if bad.sum() > 1 else "vertex has"
         raise MeshError(f"{name}: {int(bad.sum())} {many} NaN or infinite coordinates "
                         f"(the first is vertex {int(np.argmax(bad))})")
-    if F.min() < 0 or F.max() >= len(V):
-        first = int(np.argmax(((F < 0) | (F >= len(V))).any(axis=1)))
-        face = first if face_origin is None else int(face_origin[first])
+
+
+def check_indices(F: np.ndarray, n_vertices: int, name: str, face_origin: np.ndarray | None = None,
+                  first_face: int = 0) -> None:
+    """Refuse face indices outside ``[0, n_vertices)``; the message numbers the face by
+    ``face_origin`` (the file face of each triangle) or as ``first_face`` plus its row."""
+    if len(F) and (F.min() < 0 or F.max() >= n_vertices):
+        first = int(np.argmax(((F < 0) | (F >= n_vertices)).any(axis=1)))
+        face = first_face + (first if face_origin is None else int(face_origin[first]))
         raise MeshError(
-            f"{name}: face indices out of range (face {face} uses vertex {_bad_index(F[first], len(V))}, "
-            f"but the mesh has {len(V)} vertices)"
+            f"{name}: face indices out of range (face {face} uses vertex {_bad_index(F[first], n_vertices)}, "
+            f"but the mesh has {n_vertices} vertices)"
         )
 
 

@@ -17,7 +17,7 @@ from typing import IO, Iterator
 import numpy as np
 
 from ..errors import MeshError
-from ..mesh import non_integer
+from ..mesh import check_indices, check_vertices, non_integer
 from ._extent import CHUNK_BYTES, check_trailing, data_end
 from ._ply_header import (PlyElement, byte_order, declared_elements, face_list_property, mesh_elements,
                           min_record_bytes, parse_ply_header, scalar_record, triangle_record)
@@ -369,21 +369,13 @@ class BinaryPly:
             The file cannot be read or ends early, or a coordinate is NaN or infinite.
         """
         vertices = np.empty((self.n_vertices, 3))
-        n_bad = first_bad = 0
         with _reading(self.path) as handle:
             for start in range(0, self.n_vertices, BLOCK_RECORDS):
                 stop = min(start + BLOCK_RECORDS, self.n_vertices)
                 table = self._records(handle, self._vertex_offset, self._vertex_record, start, stop)
                 for k, axis in enumerate("xyz"):
                     vertices[start:stop, k] = table[axis]
-                bad = ~np.isfinite(vertices[start:stop]).all(axis=1)
-                if bad.any() and not n_bad:
-                    first_bad = start + int(np.argmax(bad))
-                n_bad += int(np.count_nonzero(bad))
-        if n_bad:
-            many = "vertices have" if n_bad > 1 else "vertex has"
-            raise MeshError(f"{self.path}: {n_bad} {many} NaN or infinite coordinates "
-                            f"(the first is vertex {first_bad})")
+        check_vertices(vertices, str(self.path))
         return vertices
 
     def faces(self, start: int, stop: int) -> np.ndarray:
@@ -406,11 +398,7 @@ class BinaryPly:
             raise MeshError(f"{name}: face {start + int(np.argmax(not_triangle))} is not a triangle; "
                             "out-of-core reading needs triangle faces")
         faces = np.ascontiguousarray(_integer_indices(table["i"], name, first_face=start), dtype=np.int64)
-        if len(faces) and (faces.min() < 0 or faces.max() >= self.n_vertices):
-            outside = (faces < 0) | (faces >= self.n_vertices)
-            first = int(np.argmax(outside.any(axis=1)))
-            raise MeshError(f"{name}: face indices out of range (face {start + first} uses vertex "
-                            f"{int(faces[first][outside[first]][0])}, but the mesh has {self.n_vertices} vertices)")
+        check_indices(faces, self.n_vertices, name, first_face=start)
         return faces
 
     def face_blocks(self, block_faces: int = BLOCK_RECORDS) -> Iterator[tuple[int, np.ndarray]]:
