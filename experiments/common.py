@@ -26,7 +26,6 @@ import re
 import shlex
 import sys
 import time
-from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Iterable, Iterator, Sequence
@@ -40,7 +39,7 @@ if importlib.util.find_spec("multinmf") is None:  # run from a checkout without 
 
 from multinmf import SegmentationSolver  # noqa: E402
 from multinmf.errors import MultinmfError  # noqa: E402
-from multinmf.evaluate import HEADERS, METRICS, Model, discover, human_table, mean_scores  # noqa: E402,F401
+from multinmf.evaluate import HEADERS, METRICS, Model, discover, human_table, mean_scores, mode_k  # noqa: E402,F401
 from multinmf.formats import load_mesh  # noqa: E402
 from multinmf.formats.seg import read_seg  # noqa: E402
 from multinmf.graph import DualGraph  # noqa: E402
@@ -143,14 +142,6 @@ def human_labels(model: Model, mesh: Mesh, strict: bool = True) -> list[np.ndarr
 def segment_counts(humans: Sequence[np.ndarray]) -> list[int]:
     """Number of distinct labels of each human segmentation."""
     return [int(len(np.unique(h))) for h in humans]
-
-
-def mode_k(counts: Sequence[int]) -> int:
-    """The most frequent human segment count (the smaller one on ties)."""
-    tally = Counter(counts)
-    if not tally:
-        raise ValueError("no usable human segmentation")
-    return min(tally, key=lambda k: (-tally[k], k))
 
 
 def score_against_humans(mesh: Mesh, humans: Sequence[np.ndarray], labels: np.ndarray) -> dict[str, float]:

@@ -19,6 +19,7 @@ import re
 import tempfile
 import textwrap
 import time
+from dataclasses import dataclass
 from functools import cached_property
 from pathlib import Path
 from typing import Any, Callable, Iterator, Sequence
@@ -30,16 +31,17 @@ from .errors import ParameterError
 from .factorize import AUTO_K, Factorization, best_factorization, check_k, resolve_k
 from .formats import as_mesh
 from .graph import dual_graph
+from .hierarchy import Hierarchy, nest
 from .labels import argmax_labels, finalize_labels
 from .multires import build_proxy, proxy_problems, segment_with_proxy
 from .outofcore import build_tiles, factorize, prepare, segment_tiles
 from .params import PREPARE, keyword_parameters, make_params, numpydoc_parameters, specs
 from .progress import Timer
-from .result import Segmentation, make_segmentation
+from .result import Segmentation, make_segmentation, nested_segmentation
 from .validation import parse_bytes
 
-__all__ = ["OutOfCoreSolver", "SegmentationSolver", "segment", "segment_many", "segment_out_of_core",
-           "with_pipeline_keywords"]
+__all__ = ["NestedSegmentations", "OutOfCoreSolver", "SegmentationSolver", "segment", "segment_many",
+           "segment_nested", "segment_out_of_core", "with_pipeline_keywords"]
 
 
 def with_pipeline_keywords(function: Callable) -> Callable:
@@ -57,6 +59,23 @@ def document_parameters(doc: str) -> str:
     """``doc`` with its ``{parameters}`` line replaced by the numpydoc of every pipeline parameter."""
     line = re.search(r"^([ \t]*)\{parameters\}$", doc, re.MULTILINE)
     return doc[:line.start()] + textwrap.indent(numpydoc_parameters(), line.group(1)) + doc[line.end():]
+
+
+@dataclass(frozen=True, eq=False)
+class NestedSegmentations:
+    """Segmentations of one mesh that nest, and their tree.
+
+    Attributes
+    ----------
+    segmentations : list of Segmentation
+        One per k, by increasing k; their ``memberships`` are None (the factors of a level's own
+        run do not describe its merged regions).
+    hierarchy : Hierarchy
+        The levels' regions, parents and split strengths (:meth:`Hierarchy.tree` for JSON).
+    """
+
+    segmentations: list[Segmentation]
+    hierarchy: Hierarchy
 
 
 class SegmentationSolver:
@@ -128,6 +147,28 @@ class SegmentationSolver:
         ks = [self.check_k(k) for k in n_segments]
         return [self.segment(k) for k in ks]
 
+    def segment_nested(self, n_segments: Sequence[int | str]) -> NestedSegmentations:
+        """Segmentations that nest: every region at a larger k lies inside one region at a smaller k.
+
+        The largest k is segmented as by :meth:`segment`; each smaller k merges regions of the
+        next larger one (see :mod:`multinmf.hierarchy`). ``["auto"]`` chooses k as :meth:`segment`
+        does and nests every k from 2 up to it.
+        """
+        ks = [self.check_k(k) for k in n_segments]
+        if AUTO_K in ks:
+            if len(ks) > 1:
+                raise ParameterError("n_segments: 'auto' nests every k from 2 to the k it chooses; give it alone")
+            chosen = self.segment(AUTO_K)
+            flat = [*self.segment_many(range(2, chosen.n_segments)), chosen]
+        else:
+            flat = self.segment_many(sorted(set(ks)))
+        mesh = self.mesh
+        graph = self.graph if self.graph is not None else self.problems[0].graph
+        hierarchy = nest({result.n_segments: result.labels[mesh.face_origin] for result in flat}, mesh, graph,
+                         self.params.eta, self.params.angular)
+        return NestedSegmentations([nested_segmentation(result, mesh.to_source(level.labels))
+                                    for result, level in zip(flat, hierarchy.levels)], hierarchy)
+
     def _options(self, params: dict[str, Any]):
         options = make_params(params, base=self.params)
         fixed = [name for name in params if specs()[name].stage == PREPARE
@@ -192,6 +233,33 @@ def segment_many(mesh: Any, F: Any = None, n_segments: Sequence[int | str] = (5,
     mesh = as_mesh(mesh, F)
     ks = [check_k(k, mesh.n_faces) for k in n_segments]
     return SegmentationSolver(mesh, map_patches=map_patches, **params).segment_many(ks)
+
+
+@with_pipeline_keywords
+def segment_nested(mesh: Any, F: Any = None, n_segments: Sequence[int | str] = (2, 3, 4, 5, 6), *,
+                   map_patches: Callable = map, **params: Any) -> NestedSegmentations:
+    """Function twin of :meth:`SegmentationSolver.segment_nested`: segmentations for several k
+    that nest (every region at a larger k inside one region at a smaller k).
+
+    Parameters
+    ----------
+    mesh : Mesh, trimesh.Trimesh, path, or (n, 3) float array
+    F : (m, 3) int array, optional
+        Faces, when vertices are given as an array.
+    n_segments : sequence of int, or ["auto"]
+        The values of k (``["auto"]``: every k from 2 to the one chosen as by :func:`segment`).
+    map_patches : callable, default ``map``
+        Multires only: how the refinement's independent problems are solved.
+    {parameters}
+
+    Returns
+    -------
+    NestedSegmentations
+    """
+    make_params(params)  # refuse bad parameters before reading the mesh
+    mesh = as_mesh(mesh, F)
+    ks = [check_k(k, mesh.n_faces) for k in n_segments]
+    return SegmentationSolver(mesh, map_patches=map_patches, **params).segment_nested(ks)
 
 
 @with_pipeline_keywords

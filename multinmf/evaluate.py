@@ -101,8 +101,23 @@ def _source_labels(mesh: Mesh, labels: np.ndarray, path: Path) -> np.ndarray:
 SegmentFn = Callable[[Mesh, list[int]], dict[int, np.ndarray]]
 
 
-def evaluate_model(model: Model, run: SegmentFn) -> dict[str, Any]:
-    """Run a method on a model with the benchmark's k protocol and score it.
+#: How ``evaluate`` chooses k: ``protocol``, one run per distinct human segment count, each human
+#: segmentation scored against the run of its count; ``mode``, one run at the most common human
+#: count (as a user who knows the part count would run it); ``auto``, the method chooses. With
+#: one run, every human segmentation is scored against it.
+K_MODES = ("protocol", "mode", "auto")
+
+
+def mode_k(counts: Sequence[int]) -> int:
+    """The most frequent of the human segment ``counts`` (the smaller one on ties)."""
+    if not len(counts):
+        raise ValueError("no human segment counts")
+    values, tally = np.unique(np.asarray(counts), return_counts=True)
+    return int(values[np.argmax(tally)])
+
+
+def evaluate_model(model: Model, run: SegmentFn, k_mode: str = "protocol") -> dict[str, Any]:
+    """Run a method on a model with the values of k of ``k_mode`` (:data:`K_MODES`) and score it.
 
     Parameters
     ----------
@@ -110,12 +125,15 @@ def evaluate_model(model: Model, run: SegmentFn) -> dict[str, Any]:
     run : callable
         ``run(mesh, ks) -> {k: labels}``, labels per file face. For ``-k auto`` it ignores
         ``ks`` and returns one entry, which is scored against every human segmentation.
+    k_mode : str
+        One of :data:`K_MODES`.
 
     Returns
     -------
     dict
-        ``id``, ``category``, ``faces``, ``k`` (the values run), ``human_k`` (the range of the
-        human segment counts, ``"min-max"``), the metrics, ``seconds``.
+        ``id``, ``category``, ``faces``, ``k`` (the values run), ``regions`` (the regions of each
+        result, counted in its labels), ``human_k`` (the range of the human segment counts,
+        ``"min-max"``), the metrics, ``seconds``.
     """
     mesh = load_mesh(model.mesh_path)
     humans = [read_seg_of(path, mesh) for path in model.seg_paths]  # all checked before the run
@@ -124,31 +142,37 @@ def evaluate_model(model: Model, run: SegmentFn) -> dict[str, Any]:
     truths = [human[mesh.face_origin] for human in humans]
     counts = [len(np.unique(h)) for h in humans]
     start = time.perf_counter()
-    results = run(mesh, sorted(set(counts)))
+    results = run(mesh, [mode_k(counts)] if k_mode == "mode" else sorted(set(counts)))
     seconds = time.perf_counter() - start
     scores = []
     for truth, path, count in zip(truths, model.seg_paths, counts):
         labels = results[count] if count in results else next(iter(results.values()))
         scores.append(compare(mesh.vertices, mesh.faces, _source_labels(mesh, labels, path), truth))
     return {"id": model.id, "category": model.category, "faces": mesh.n_source_faces,
-            "k": ",".join(str(k) for k in results), "human_k": f"{min(counts)}-{max(counts)}",
+            "k": ",".join(str(k) for k in results),
+            "regions": ",".join(str(len(np.unique(labels))) for labels in results.values()),
+            "human_k": f"{min(counts)}-{max(counts)}",
             **mean_scores(scores), "seconds": seconds}
 
 
-def segmenter(k_mode: str, **params: Any) -> SegmentFn:
-    """The ``run`` function of :func:`evaluate_model` for the pipeline with ``params``."""
-    from .api import segment, segment_many
+def segmenter(k_mode: str, hierarchical: bool = False, **params: Any) -> SegmentFn:
+    """The ``run`` function of :func:`evaluate_model` for the pipeline with ``params``; with
+    ``hierarchical``, the segmentations of the values of k nest (:func:`multinmf.api.segment_nested`;
+    for ``auto`` the chosen level is the flat run's, so it changes nothing)."""
+    from .api import segment, segment_many, segment_nested
 
     def run(mesh: Mesh, ks: list[int]) -> dict[int, np.ndarray]:
         if k_mode == "auto":
             result = segment(mesh, None, "auto", **params)
             return {result.n_segments: result.labels}
-        return {k: r.labels for k, r in zip(ks, segment_many(mesh, None, ks, **params))}
+        results = (segment_nested(mesh, None, ks, **params).segmentations if hierarchical
+                   else segment_many(mesh, None, ks, **params))
+        return {r.n_segments: r.labels for r in results}
 
     return run
 
 
-def evaluate_models(models: Iterable[Model], run: SegmentFn, cache_dir: Path
+def evaluate_models(models: Iterable[Model], run: SegmentFn, cache_dir: Path, k_mode: str = "protocol"
                     ) -> tuple[list[dict[str, Any]], dict[str, dict[str, float | None]]]:
     """Every model's row (:func:`evaluate_model`) and the human scores of those that succeeded.
 
@@ -163,11 +187,13 @@ def evaluate_models(models: Iterable[Model], run: SegmentFn, cache_dir: Path
         As for :func:`evaluate_model`.
     cache_dir : Path
         Where the human scores are cached (:func:`human_table`).
+    k_mode : str
+        As for :func:`evaluate_model`.
     """
     rows, human = [], {}
     for model in models:
         try:
-            row = evaluate_model(model, run)
+            row = evaluate_model(model, run, k_mode)
             human[model.id] = human_table([model], cache_dir)[model.id]
         except Exception as err:  # one bad model must never stop the benchmark
             message = " ".join(failure_message(str(model.mesh_path), err).split())  # one line, no tabs
@@ -198,8 +224,8 @@ def summarise(rows: list[dict[str, Any]], human: dict[str, dict[str, float | Non
               chosen_k: bool = False) -> str:
     """Markdown summary: overall and per-category means of the method and of the humans.
 
-    With ``chosen_k`` (``-k auto``) it also counts the models whose chosen k lies within the
-    range of their human segment counts.
+    With ``chosen_k`` (``-k auto``) it also counts the models whose region count lies within
+    the range of their human segment counts.
     """
     done = [r for r in rows if "error" not in r]
     lines = [f"# {title}", "", f"{len(done)} of {len(rows)} models segmented.", "",
@@ -219,7 +245,7 @@ def summarise(rows: list[dict[str, Any]], human: dict[str, dict[str, float | Non
     lines.append("| Human (leave-one-out) | " + f"{len(done)} | " + " | ".join(_fmt(human_all[m]) for m in METRICS) + " | | |")
     if chosen_k and done:
         inside = sum(_k_in_range(r) for r in done)
-        lines += ["", f"Chosen k within the range of the model's human segment counts: {inside} of "
+        lines += ["", f"Regions within the range of the model's human segment counts: {inside} of "
                   f"{len(done)} models ({100 * inside / len(done):.0f} %)."]
     failed = [r for r in rows if "error" in r]
     if failed:
@@ -229,7 +255,7 @@ def summarise(rows: list[dict[str, Any]], human: dict[str, dict[str, float | Non
 
 def _k_in_range(row: dict[str, Any]) -> bool:
     low, high = (int(v) for v in row["human_k"].split("-"))
-    return low <= int(row["k"]) <= high
+    return low <= int(row["regions"]) <= high
 
 
 def _fmt(value: float | None) -> str:
@@ -237,7 +263,7 @@ def _fmt(value: float | None) -> str:
 
 
 def write_per_model(path: Path, rows: list[dict[str, Any]]) -> None:
-    columns = ["id", "category", "faces", "k", "human_k", *METRICS, "seconds", "error"]
+    columns = ["id", "category", "faces", "k", "regions", "human_k", *METRICS, "seconds", "error"]
     with atomic_open(path) as handle:
         handle.write("\t".join(columns) + "\n")
         for row in rows:

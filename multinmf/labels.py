@@ -69,25 +69,56 @@ def cut_concavity(labels: np.ndarray, mesh: Mesh, graph: DualGraph, eta: float =
     cut = np.asarray(labels)[i] != np.asarray(labels)[j]
     if not cut.any():
         return 0.0
+    density, length = cut_bend_density(cut, mesh, graph, eta, angular, radius)
+    if length.sum() <= 0:
+        return float(density.mean()) if len(density) else 0.0
+    return float(np.dot(density, length) / length.sum())
+
+
+def cut_bend_density(cut: np.ndarray, mesh: Mesh, graph: DualGraph, eta: float = ETA,
+                     angular: str = "angle", radius: float = SCORE_RADIUS) -> tuple[np.ndarray, np.ndarray]:
+    """The bend density around every cut pair, relative to the surface's (see :func:`cut_concavity`).
+
+    Parameters
+    ----------
+    cut : (e,) bool array
+        The pairs of ``graph`` that are cut.
+    mesh, graph : Mesh, DualGraph
+    eta, angular, radius
+        As in :func:`cut_concavity`.
+
+    Returns
+    -------
+    density : (c,) float64 array
+        For each cut pair (in pair order), the kernel bend density at its mesh edge over the
+        surface's mean density (dimensionless; 1 = as bent as the surface on average); zeros on a
+        flat surface.
+    length : (c,) float64 array
+        The cut length each pair stands for: its edge's length, shared among the cut pairs of a
+        non-manifold fan (so that the lengths sum to the cut's length).
+    """
+    cut = np.asarray(cut, dtype=bool)
     edge, first = _mesh_edges(graph)
     length = shared_edge_lengths(mesh, graph)
     bend = np.bincount(edge, weights=local_distances(mesh, graph, delta=0.0, eta=eta, angular=angular) * length)
     cut_weight = np.bincount(edge, weights=np.where(cut, length, 0.0))
-    is_cut = np.bincount(edge, weights=cut) > 0
+    cut_pairs_of_edge = np.bincount(edge, weights=cut)
+    is_cut = cut_pairs_of_edge > 0
     area = float(mesh.face_areas.sum())
     r = radius * np.sqrt(area)
+    pair_edge = edge[cut]
+    pair_length = (cut_weight / np.maximum(cut_pairs_of_edge, 1))[pair_edge]
     if bend.sum() <= 0 or r <= 0:
-        return 0.0
+        return np.zeros(len(pair_edge)), pair_length
     ends = graph.edge_vertices[first]
     midpoints = 0.5 * (mesh.vertices[ends[:, 0]] + mesh.vertices[ends[:, 1]])
     near = cKDTree(midpoints[is_cut]).sparse_distance_matrix(cKDTree(midpoints), r, output_type="ndarray")
     weight = 1.0 - (near["v"] / r) ** 2
-    density = np.bincount(near["i"], weights=weight * bend[near["j"]], minlength=int(is_cut.sum()))
-    density /= 0.5 * np.pi * r * r
-    cut_length = cut_weight[is_cut]
-    mean_density = (np.dot(density, cut_length) / cut_length.sum() if cut_length.sum() > 0
-                    else density.mean())
-    return float(mean_density / (bend.sum() / area))
+    density = np.bincount(near["i"], weights=weight * bend[near["j"]], minlength=int(is_cut.sum())).astype(float)
+    density /= 0.5 * np.pi * r * r * (bend.sum() / area)
+    edge_density = np.zeros(len(is_cut))
+    edge_density[is_cut] = density
+    return edge_density[pair_edge], pair_length
 
 
 def _mesh_edges(graph: DualGraph) -> tuple[np.ndarray, np.ndarray]:

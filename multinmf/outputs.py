@@ -21,6 +21,7 @@ from typing import Any
 
 import numpy as np
 
+from . import __version__
 from .colors import colors_of
 from .errors import ParameterError
 from .fileio import atomic_open, check_output_directory, make_directory, remove_on_commit, staged_outputs
@@ -253,6 +254,15 @@ def check_streamed_outputs(outputs: OutputSet, html: Path | None) -> None:
     if given:
         raise ParameterError(f"{', '.join(given)}: not available out of core (each would hold the whole "
                              "mesh in memory)")
+
+
+def write_tree(path: str | os.PathLike, hierarchy: Any, output_sets: list[OutputSet], extra: dict[str, Any]) -> None:
+    """Write the tree of nested segmentations (:meth:`multinmf.hierarchy.Hierarchy.tree`) as JSON,
+    each level with the outputs written for it."""
+    tree = hierarchy.tree()
+    for level, outputs in zip(tree["levels"], output_sets):
+        level["outputs"] = outputs.describe()
+    write_json(path, {"version": __version__, **extra, **tree})
 
 
 def _summary(outputs: OutputSet, result: Any, extra: dict[str, Any], load_seconds: float,

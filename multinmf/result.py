@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -121,6 +121,24 @@ def labelled_segmentation(labels: np.ndarray, factors: Factorization, k: int, ti
         params={**params.to_json(), "k": k},
         info=info,
     )
+
+
+def nested_segmentation(result: Segmentation, labels: np.ndarray) -> Segmentation:
+    """``result`` with the ``labels`` (per file face) of its level in a nesting, without memberships;
+    its ``info`` gives the region count of its own run (``flat_regions``) and says why the count
+    is not k."""
+    n_regions = int(labels.max()) + 1
+    k = result.n_segments
+    info = {name: value for name, value in result.info.items() if name not in ("fewer_regions", "more_regions")}
+    info["flat_regions"] = result.n_regions
+    if n_regions < k:
+        info["fewer_regions"] = (result.info["fewer_regions"] if n_regions == result.n_regions else
+                                 f"it nests in the segmentation of a larger k, which has only {n_regions} regions")
+    if n_regions > k:
+        info["more_regions"] = result.info.get("more_regions") or (
+            "it nests in the segmentation of a larger k, whose regions do not merge into fewer "
+            "(separate connected components)")
+    return replace(result, labels=labels, memberships=None, n_regions=n_regions, info=info)
 
 
 def fewer_regions_reason(n_regions: int, k: int, memberships: np.ndarray, min_region_fraction: float) -> str | None:

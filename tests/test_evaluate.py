@@ -7,7 +7,7 @@ import pytest
 
 from multinmf import datasets
 from multinmf.cli import main
-from multinmf.evaluate import discover, evaluate_model, human_scores, segmenter
+from multinmf.evaluate import discover, evaluate_model, human_scores, mode_k, segmenter
 from multinmf import load_mesh
 from multinmf.formats.off import write_off
 from multinmf.formats.seg import write_seg
@@ -52,6 +52,24 @@ def test_protocol_runs_once_per_distinct_segment_count(psb):
     assert row["ri"] == 0 and row["cd"] == 0  # each human compared with the run of its own count
 
 
+def test_mode_runs_once_at_the_most_common_count_and_scores_every_human(psb):
+    model = discover(psb, ["1"])[0]
+    calls = []
+
+    def run(mesh, ks):
+        calls.append(ks)
+        return {ks[0]: np.loadtxt(model.seg_paths[1], dtype=int)}
+
+    row = evaluate_model(model, run, k_mode="mode")
+    assert calls == [[4]]  # counts 5 and 4: a tie goes to the smaller
+    assert row["k"] == "4" and row["regions"] == "4" and row["ri"] > 0  # the 5-segment human differs
+
+
+@pytest.mark.parametrize("counts, expected", [([6, 6, 8, 8, 13], 6), ([3], 3), ([9, 5, 9, 2], 9)])
+def test_mode_k(counts, expected):
+    assert mode_k(counts) == expected
+
+
 def test_human_row_is_leave_one_out(psb):
     model = discover(psb, ["1"])[0]
     scores = human_scores(model, load_mesh(model.mesh_path))
@@ -67,8 +85,8 @@ def test_evaluate_command_writes_tables(psb, tmp_path, monkeypatch, capsys):
     monkeypatch.setenv("MULTINMF_CACHE", str(tmp_path / "cache"))
     assert main(["evaluate", "--psb", str(psb), "--out", str(tmp_path / "ev"), "--quiet"]) == 0
     table = (tmp_path / "ev" / "per_model.tsv").read_text().splitlines()
-    assert table[0].startswith("id\tcategory\tfaces\tk\thuman_k\tcd") and len(table) == 3
-    assert table[1].split("\t")[3:5] == ["4,5", "4-5"]
+    assert table[0].startswith("id\tcategory\tfaces\tk\tregions\thuman_k\tcd") and len(table) == 3
+    assert table[1].split("\t")[3:6] == ["4,5", "4,5", "4-5"]
     summary = (tmp_path / "ev" / "summary.md").read_text()
     assert "Human (leave-one-out)" in summary and "| Table | 1 |" in summary
     assert "Human (leave-one-out)" in capsys.readouterr().out

@@ -8,18 +8,19 @@ from pathlib import Path
 from typing import Any
 
 from ..errors import ParameterError
+from ..evaluate import K_MODES
 from ..params import DEFAULTS
 from .options import add_pipeline_options, flag_of, pipeline_params
-
-K_MODES = ("protocol", "auto")
-
 
 def add_parser(commands: Any) -> argparse.ArgumentParser:
     ev = commands.add_parser("evaluate", help="score a method on the Princeton benchmark")
     ev.add_argument("--psb", type=Path, required=True, help="benchmark folder (models.tsv, off/, seg/)")
     ev.add_argument("--models", help="comma-separated model ids (default all)")
     ev.add_argument("-k", default="protocol", choices=K_MODES,
-                    help="protocol: one run per human segment count (default); auto: the method picks k")
+                    help="protocol: one run per human segment count (default); mode: one run at the most common "
+                         "human count; auto: the method picks k")
+    ev.add_argument("--hierarchical", action="store_true",
+                    help="nest the runs of each model (segment --hierarchical)")
     ev.add_argument("--out", type=Path, default=Path("out/evaluate"), help="results folder")
     add_pipeline_options(ev)
     return ev
@@ -60,11 +61,12 @@ def run(args: argparse.Namespace) -> int:
     params = pipeline_params(args)
     per_model, summary_md = args.out / "per_model.tsv", args.out / "summary.md"
     _prepare_out(args.out, [per_model, summary_md])
-    run_model = segmenter(args.k, **params)  # its bars (distances, NMF k=…) show the model's progress per k
+    run_model = segmenter(args.k, args.hierarchical, **params)  # its bars (distances, NMF k=…) show the model's progress per k
     cache = Path(os.environ.get("MULTINMF_CACHE", Path.home() / ".cache" / "multinmf"))
     rows, human = evaluate_models(bar(models, desc="models", enabled=not args.quiet, unit="model", leave=True),
-                                  run_model, cache)
-    summary = summarise(rows, human, title(args.k, params), chosen_k=args.k == "auto")
+                                  run_model, cache, args.k)
+    name = f"{args.k}, hierarchical" if args.hierarchical else args.k
+    summary = summarise(rows, human, title(name, params), chosen_k=args.k == "auto")
     write_per_model(per_model, rows)
     with atomic_open(summary_md) as handle:
         handle.write(summary)

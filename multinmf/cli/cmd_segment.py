@@ -11,6 +11,7 @@ from pathlib import Path
 from typing import Any, Callable, Iterator
 
 from ..errors import MultinmfError, ParameterError
+from ..factorize import AUTO_K, AUTO_K_MAX
 from ..mesh import BYTES_PER_FACE, default_max_faces
 from ..validation import parse_bytes
 from ..outputs import OutputSet
@@ -22,7 +23,15 @@ def add_parser(commands: Any) -> argparse.ArgumentParser:
     seg = commands.add_parser("segment", help="segment a mesh into k parts")
     seg.add_argument("input", type=Path, help="mesh file (OFF, PLY, OBJ, STL, GLB)")
     seg.add_argument("-k", "--n-segments", dest="k", type=k_values, required=True,
-                     help="number of segments, a list such as 4,6,8 (one output set per k), or auto")
+                     help="number of segments, a list such as 4,6,8 or a range such as 2..12 (one output "
+                          "set per k), or auto")
+    nesting = seg.add_mutually_exclusive_group()
+    nesting.add_argument("--hierarchical", action="store_true",
+                         help="segmentations that nest: every region at a larger k lies inside one region at "
+                              "a smaller k (with -k auto: every k from 2 to the chosen one); one output set per "
+                              "k and OUT_tree.json (each region's parent, each split's strength)")
+    nesting.add_argument("--flat", action="store_true",
+                         help="segment each k on its own (the default)")
     seg.add_argument("-o", "--output", type=Path, required=True,
                      help="coloured, labelled mesh to write, in the format of its extension: .ply (face "
                           "property 'label'), .obj ('g segNN' groups), .off (colours only), .vtp or .vtk "
@@ -62,9 +71,19 @@ def add_parser(commands: Any) -> argparse.ArgumentParser:
     return seg
 
 
-def _output_sets(args: argparse.Namespace) -> list[OutputSet]:
+def _output_sets(args: argparse.Namespace, ks: list[int | str] | None = None) -> list[OutputSet]:
+    """The output sets of ``ks`` (default ``-k``'s values): the given names for one flat k, else
+    one set per k named ``OUT_k4.ply``, ...; with --hierarchical and auto, every k it may choose."""
     outputs = OutputSet(args.output, args.seg, args.json, args.memberships, args.split_dir, args.png)
-    return [outputs] if len(args.k) == 1 else [outputs.for_k(k) for k in args.k]
+    ks = args.k if ks is None else ks
+    if args.hierarchical and ks == [AUTO_K]:
+        ks = list(range(2, AUTO_K_MAX + 1))
+    return [outputs] if len(ks) == 1 and not args.hierarchical else [outputs.for_k(k) for k in ks]
+
+
+def _tree_path(args: argparse.Namespace) -> Path:
+    """``OUT_tree.json`` beside ``-o OUT.ply``: the tree of a hierarchical run."""
+    return args.output.with_name(f"{args.output.stem}_tree.json")
 
 
 def _check_outputs(args: argparse.Namespace, output_sets: list[OutputSet]) -> None:
@@ -76,8 +95,12 @@ def _check_outputs(args: argparse.Namespace, output_sets: list[OutputSet]) -> No
         check_picture_path(args.png)
     if args.html is not None:
         check_page_path(args.html)
+    if args.hierarchical and args.memberships is not None:
+        raise ParameterError("--memberships: a hierarchical run's merged regions have no memberships of their own; "
+                             "leave out --hierarchical or --memberships")
     files = [path for outputs in output_sets for path in outputs.files()]
     files += [args.html] if args.html is not None else []
+    files += [_tree_path(args)] if args.hierarchical else []
     check_output_paths(files, args.input)
     check_output_format(args.output)
     for outputs in output_sets:
@@ -93,7 +116,7 @@ def run(args: argparse.Namespace) -> int:
     from ..fileio import staged_outputs
     from ..formats import declared_face_count, load_mesh
     from ..mesh import face_limit
-    from ..outputs import write_outputs
+    from ..outputs import write_outputs, write_tree
     from ..viewer import write_viewer
 
     output_sets = _output_sets(args)
@@ -118,13 +141,21 @@ def run(args: argparse.Namespace) -> int:
         load_seconds = time.perf_counter() - start
         log(f"{args.input}: {mesh.n_source_faces} faces ({mesh.n_faces} triangles)")
         with _engine(args, security, log) as map_patches, threadpool_limits(limits=args.threads):
-            results = api.segment_many(mesh, None, args.k, map_patches=map_patches, **params)
+            if args.hierarchical:
+                nested = api.segment_nested(mesh, None, args.k, map_patches=map_patches, **params)
+                results = nested.segmentations
+                output_sets = _output_sets(args, [result.n_segments for result in results])
+            else:
+                results = api.segment_many(mesh, None, args.k, map_patches=map_patches, **params)
     run_info = {"input": str(args.input), "input_sha256": _sha256(args.input),
                 "threads": args.threads, "max_faces": max_faces}
     with staged_outputs():  # every output file appears, or none does
         for result, outputs in zip(results, output_sets):
             write_outputs(outputs, mesh, result, run_info, load_seconds, args.up)
             _report(result, outputs, log)
+        if args.hierarchical:
+            write_tree(_tree_path(args), nested.hierarchy, output_sets, run_info)
+            log(f"tree of {len(results)} nested levels -> {_tree_path(args)}")
         if args.html is not None:
             write_viewer(args.html, mesh, [(f"k = {result.n_segments}", result.labels) for result in results])
             log(f"explore -> {args.html}")
@@ -142,6 +173,9 @@ def _run_out_of_core(args: argparse.Namespace, output_sets: list[OutputSet], par
     from ..formats.ply import BinaryPly
     from ..outputs import check_streamed_outputs, write_streamed_outputs
 
+    if args.hierarchical:
+        raise ParameterError("--hierarchical needs the mesh in memory; out of core (over --max-memory or "
+                             "--out-of-core) segments each k on its own")
     for outputs in output_sets:
         check_streamed_outputs(outputs, args.html)
     source = BinaryPly.open(args.input)  # out of core reads binary PLY only: say so before anything

@@ -80,18 +80,28 @@ def pipeline_params(args: argparse.Namespace) -> dict[str, Any]:
 
 
 def k_values(text: str) -> list[int | str]:
-    """``-k``: ``5``, a list ``4,6,8``, or ``auto``."""
+    """``-k``: ``5``, a list ``4,6,8``, a range ``2..12`` (both ends in), a mix ``2..4,6``, or ``auto``."""
     if text == AUTO_K:
         return [AUTO_K]
     try:
-        values = [int(part) for part in text.split(",")]
+        values = [v for part in text.split(",") for v in _k_part(part)]
     except ValueError:
-        raise argparse.ArgumentTypeError(f"-k takes integers such as 5 or 4,6,8, or auto; got {text!r}") from None
+        raise argparse.ArgumentTypeError(f"-k takes integers such as 5, 4,6,8 or 2..12, or auto; got {text!r}") from None
     if any(v < 1 for v in values):
         raise argparse.ArgumentTypeError(f"-k values must be at least 1, got {text!r}")
     if len(set(values)) != len(values):
         raise argparse.ArgumentTypeError(f"-k values must differ, got {text!r}")
     return values
+
+
+def _k_part(part: str) -> list[int]:
+    """``5`` -> [5]; ``2..4`` -> [2, 3, 4] (a range must run upwards)."""
+    if ".." not in part:
+        return [int(part)]
+    low, high = (int(end) for end in part.split(".."))
+    if high < low:
+        raise ValueError(part)
+    return list(range(low, high + 1))
 
 
 def positive_int(text: str) -> int:
