@@ -99,8 +99,8 @@ def test_auto_k_reports_how_often_k_is_in_the_human_range(psb, tmp_path, monkeyp
     rows = [line.split("\t") for line in (tmp_path / "ev" / "per_model.tsv").read_text().splitlines()[1:]]
     inside = 0
     for row in rows:
-        low, high = map(int, row[4].split("-"))
-        inside += low <= int(row[3]) <= high  # one chosen k per model
+        low, high = map(int, row[5].split("-"))
+        inside += low <= int(row[4]) <= high  # the regions of the one run per model
     summary = (tmp_path / "ev" / "summary.md").read_text()
     assert f"human segment counts: {inside} of 2 models" in summary
 
