@@ -28,7 +28,7 @@ import numpy as np
 
 from .affinity import AffinityProblem, prepare_affinities
 from .errors import ParameterError
-from .factorize import AUTO_K, Factorization, best_factorization, check_k, resolve_k
+from .factorize import AUTO_K, Factorization, check_k, factorize_for_k
 from .formats import as_mesh
 from .graph import dual_graph
 from .hierarchy import Hierarchy, nest
@@ -109,6 +109,7 @@ class SegmentationSolver:
         self.mesh = as_mesh(mesh, F).normalized  # extreme scales: an exact power-of-two copy; labels carry over
         self.map_patches = map_patches
         self._timer = Timer()
+        self._factorizations: dict = {}  # (k, params) -> factorisation: each k factorised once
         self.graph = self.proxy = None
         if self.params.resolution == "multires":
             with self._timer.stage("graph"):
@@ -130,7 +131,8 @@ class SegmentationSolver:
         return k if self.proxy is None else _check_proxy_k(k, self.proxy.mesh.n_faces, self.params.proxy_faces)
 
     def segment(self, n_segments: int | str = 5, **params: Any) -> Segmentation:
-        """Segment the mesh into ``n_segments`` parts (``"auto"``: the largest eigengap, k ≤ 12).
+        """Segment the mesh into ``n_segments`` parts (``"auto"``: the k ≤ 12 of
+        :func:`multinmf.factorize.choose_k`).
 
         ``params`` override the solver's parameters that act after the affinity.
         """
@@ -140,7 +142,7 @@ class SegmentationSolver:
             return self._segment_full(k, options)
         shared = {**self._timer.seconds, **{f"proxy_{name}": s for name, s in self.problems[0].timings.items()}}
         return segment_with_proxy(self.mesh, self.graph, self.proxy, self.problems, k, options, shared,
-                                  self.map_patches)
+                                  self.map_patches, self._factorizations)
 
     def segment_many(self, n_segments: Sequence[int | str]) -> list[Segmentation]:
         """One :class:`Segmentation` per value of ``n_segments``, every k checked first."""
@@ -180,15 +182,14 @@ class SegmentationSolver:
 
     def _segment_full(self, k: int | str, params) -> Segmentation:
         timer = Timer()
-        with timer.stage("choose_k"):
-            k = resolve_k(self.problems[0], k)
 
         def final_labels(problem: AffinityProblem, factors: Factorization) -> np.ndarray:
             return finalize_labels(argmax_labels(factors.memberships), problem.mesh, problem.graph,
                                    split=params.split_regions, min_region_fraction=params.min_region_fraction)
 
-        with timer.stage(params.method):
-            problem, factors, labels = best_factorization(self.problems, k, params, final_labels)
+        with timer.stage("choose_k" if k == AUTO_K else params.method):
+            k, problem, factors, labels = factorize_for_k(self.problems, k, params, final_labels,
+                                                          self._factorizations)
         return make_segmentation(problem.mesh, labels, factors, k, {**problem.timings, **timer.seconds},
                                  params, info={"chosen_affinity": problem.kind})
 
@@ -218,7 +219,7 @@ def segment_many(mesh: Any, F: Any = None, n_segments: Sequence[int | str] = (5,
     F : (m, 3) int array, optional
         Faces, when vertices are given as an array.
     n_segments : sequence of int or "auto"
-        The values of k (``"auto"``: the largest eigengap of the normalised affinity, k ≤ 12).
+        The values of k (``"auto"``: the k ≤ 12 of :func:`multinmf.factorize.choose_k`).
     map_patches : callable, default ``map``
         Multires only: how the refinement's independent problems are solved (see
         :class:`SegmentationSolver`).

@@ -24,8 +24,8 @@ class NMFSegmenter(BaseEstimator):
     Parameters
     ----------
     n_segments : int or "auto", default 5
-        Rank k of the factorisation (the number of parts sought); ``"auto"`` picks k ≤ 12 from
-        the largest eigengap of the normalised affinity.
+        Rank k of the factorisation (the number of parts sought); ``"auto"`` picks k ≤ 12 by
+        :func:`multinmf.factorize.choose_k` (the weakest boundary strongest for its number of parts).
     {parameters}
 
     Attributes

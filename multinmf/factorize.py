@@ -11,14 +11,17 @@ import numpy as np
 
 from .affinity import AffinityProblem, degrees
 from .errors import ParameterError
-from .labels import cut_concavity, split_disconnected
+from .labels import cut_concavity, split_disconnected, weakest_boundary
 from .nmf import normalize_memberships, sparse_nmf
 from .params import Params
 from .progress import progress_bar
 
-#: ``n_segments="auto"``: k from the largest eigengap of the normalised affinity.
+#: ``n_segments="auto"``: the k of 2 .. AUTO_K_MAX whose segmentation scores highest on
+#: (weakest boundary strength) x k ** AUTO_K_POWER (:func:`choose_k`). The power was chosen on one
+#: benchmark model per category and confirmed on the other two (experiments/README.md, "-k auto").
 AUTO_K = "auto"
 AUTO_K_MAX = 12
+AUTO_K_POWER = 0.6
 #: NMF of a multires proxy, where ``tol`` is left to the solver: its labels only start the
 #: boundary refinement at full resolution, so the iterations stop at a relative objective
 #: decrease of 0.3 % (about 60 % of the solver's 1e-3 iterations; 1e-2 moved some models' labels)
@@ -66,15 +69,6 @@ def check_k(k: Any, n_faces: int) -> int | str:
     if k > n_faces:
         raise ParameterError(f"n_segments={k} exceeds the number of faces ({n_faces})")
     return int(k)
-
-
-def resolve_k(problem: AffinityProblem, k: int | str) -> int:
-    """``k`` itself, or for ``"auto"`` the eigengap estimate on the problem's affinity."""
-    if k != AUTO_K:
-        return int(k)
-    from .spectral import eigengap_k
-
-    return eigengap_k(problem.affinity, k_max=min(AUTO_K_MAX, problem.mesh.n_faces - 1))
 
 
 def restarts(params: Params) -> list[tuple[str, int]]:
@@ -183,6 +177,50 @@ def _factorize_block(affinity: np.ndarray, row_scale: np.ndarray, k: int, params
                                  init=init, seed=seed, on_iteration=bar.update, **options)
                       for init, seed in runs), key=lambda r: r.objective[-1])
     return Factorization(result.memberships, result.W.astype(np.float32), result.objective, result.n_iter)
+
+
+#: A solver's factorisations already made: ``(k, params) -> (problem, factors, labels)``.
+Memo = dict[tuple[int, Params], tuple[AffinityProblem, "Factorization", np.ndarray]]
+
+
+def factorize_for_k(problems: Sequence[AffinityProblem], k: int | str, params: Params,
+                    labels_of: Callable[[AffinityProblem, Factorization], np.ndarray], memo: Memo | None = None,
+                    ) -> tuple[int, AffinityProblem, Factorization, np.ndarray]:
+    """``(k, problem, factors, labels)``: :func:`best_factorization` at ``k``, or for ``"auto"``
+    at the k :func:`choose_k` picks. ``memo`` keeps the factorisations made, so that a solver
+    asked for several k (``-k auto --hierarchical``) factorises each k once."""
+    memo = {} if memo is None else memo
+    if k == AUTO_K:
+        return choose_k(problems, params, labels_of, memo)
+    return (int(k), *_memoized(problems, int(k), params, labels_of, memo))
+
+
+def choose_k(problems: Sequence[AffinityProblem], params: Params,
+             labels_of: Callable[[AffinityProblem, Factorization], np.ndarray], memo: Memo | None = None,
+             k_max: int = AUTO_K_MAX) -> tuple[int, AffinityProblem, Factorization, np.ndarray]:
+    """Segment for every k of 2 .. ``k_max`` and keep the k whose weakest boundary, scaled by
+    ``k ** AUTO_K_POWER``, is strongest.
+
+    A part is worth cutting off where its boundary follows a concave crease (the minima rule):
+    raising k adds parts until some boundary has to run across smooth surface, and the weakest
+    boundary's strength (:func:`multinmf.labels.weakest_boundary`) drops. The power of k trades
+    that drop against the extra parts. Returns as :func:`factorize_for_k`.
+    """
+    memo = {} if memo is None else memo
+    best = None
+    for k in range(2, min(k_max, problems[0].mesh.n_faces) + 1):
+        problem, factors, labels = _memoized(problems, k, params, labels_of, memo)
+        score = weakest_boundary(split_disconnected(labels, problem.graph), problem.mesh, problem.graph,
+                                 params.eta, params.angular) * k ** AUTO_K_POWER
+        if best is None or score > best[0]:
+            best = (score, k, problem, factors, labels)
+    return best[1:]
+
+
+def _memoized(problems, k, params, labels_of, memo: Memo):
+    if (k, params) not in memo:
+        memo[k, params] = best_factorization(problems, k, params, labels_of)
+    return memo[k, params]
 
 
 def best_factorization(problems: Sequence[AffinityProblem], k: int, params: Params,

@@ -121,6 +121,45 @@ def cut_bend_density(cut: np.ndarray, mesh: Mesh, graph: DualGraph, eta: float =
     return edge_density[pair_edge], pair_length
 
 
+def boundary_strengths(regions: np.ndarray, mesh: Mesh, graph: DualGraph, eta: float = ETA,
+                       angular: str = "angle") -> tuple[np.ndarray, np.ndarray]:
+    """The strength of the boundary between every two adjacent regions.
+
+    Parameters
+    ----------
+    regions : (m,) int array
+        Region labels (connected regions, e.g. from :func:`split_disconnected`).
+    mesh, graph : Mesh, DualGraph
+    eta, angular
+        As in :func:`cut_concavity`.
+
+    Returns
+    -------
+    pairs : (b, 2) int64 array
+        The adjacent region pairs ``(a, b)``, ``a < b``, in label order.
+    strength : (b,) float64 array
+        The length-weighted mean of :func:`cut_bend_density` along each boundary (dimensionless;
+        higher = a deeper concave crease).
+    """
+    regions = np.asarray(regions, dtype=np.int64)
+    i, j = graph.pairs.T
+    cut = regions[i] != regions[j]
+    density, length = cut_bend_density(cut, mesh, graph, eta, angular)
+    ends = np.sort(np.stack([regions[i][cut], regions[j][cut]], axis=1), axis=1)
+    pairs, boundary = np.unique(ends, axis=0, return_inverse=True)
+    total = np.bincount(boundary.ravel(), weights=length, minlength=len(pairs))
+    bend = np.bincount(boundary.ravel(), weights=density * length, minlength=len(pairs))
+    return pairs.reshape(-1, 2), np.divide(bend, total, out=np.zeros(len(pairs)), where=total > 0)
+
+
+def weakest_boundary(regions: np.ndarray, mesh: Mesh, graph: DualGraph, eta: float = ETA,
+                     angular: str = "angle") -> float:
+    """The strength of the weakest boundary between two regions (:func:`boundary_strengths`);
+    0 for a single region."""
+    strength = boundary_strengths(regions, mesh, graph, eta, angular)[1]
+    return float(strength.min()) if len(strength) else 0.0
+
+
 def _mesh_edges(graph: DualGraph) -> tuple[np.ndarray, np.ndarray]:
     """The mesh edge of every dual pair, numbered in the order of their first pair.
 

@@ -18,7 +18,7 @@ from scipy.spatial import cKDTree
 
 from .affinity import PROXY_ADVICE, AffinityProblem, prepare_affinities
 from .decimate import decimate_parts
-from .factorize import Factorization, best_factorization, resolve_k
+from .factorize import AUTO_K, Factorization, Memo, factorize_for_k
 from .graph import DualGraph
 from .labels import absorb_fragments, argmax_labels, finalize_labels, snap_to_creases
 from .mesh import Mesh
@@ -200,24 +200,22 @@ def proxy_problems(proxy: Mesh, params: Params) -> list[AffinityProblem]:
     return prepare_affinities(proxy, **params.affinity_options(), advice=PROXY_ADVICE, exact_distances=False)
 
 
-def factorize_proxy(problems: Sequence[AffinityProblem], k: int | str, params: Params,
-                    timer: Timer) -> tuple[int, AffinityProblem, Factorization, np.ndarray]:
+def factorize_proxy(problems: Sequence[AffinityProblem], k: int | str, params: Params, timer: Timer,
+                    memo: Memo | None = None) -> tuple[int, AffinityProblem, Factorization, np.ndarray]:
     """Choose k and factorise the proxy's problems: ``(k, problem, factors, proxy_labels)``, the
-    best problem and its factors, and its argmax labels with small fragments absorbed."""
-    with timer.stage("choose_k"):
-        k = resolve_k(problems[0], k)
-
+    best problem and its factors, and its argmax labels with small fragments absorbed (``memo``:
+    see :func:`multinmf.factorize.factorize_for_k`)."""
     def proxy_labels_of(problem, factors):
         return absorb_fragments(argmax_labels(factors.memberships), problem.mesh, problem.graph,
                                 params.min_region_fraction)
 
-    with timer.stage(params.method):
-        problem, factors, proxy_labels = best_factorization(problems, k, params, proxy_labels_of)
-    return k, problem, factors, proxy_labels
+    with timer.stage("choose_k" if k == AUTO_K else params.method):
+        return factorize_for_k(problems, k, params, proxy_labels_of, memo)
 
 
 def segment_with_proxy(mesh: Mesh, graph: DualGraph, proxy: Proxy, problems: Sequence[AffinityProblem], k: int | str,
-                       params: Params, shared_timings: dict[str, float], map_patches: Callable = map) -> Segmentation:
+                       params: Params, shared_timings: dict[str, float], map_patches: Callable = map,
+                       memo: Memo | None = None) -> Segmentation:
     """Segment ``mesh`` with ``k`` parts through its proxy's prepared affinity problems.
 
     Parameters
@@ -234,13 +232,15 @@ def segment_with_proxy(mesh: Mesh, graph: DualGraph, proxy: Proxy, problems: Seq
         Seconds of the k-independent stages (graph, proxy, proxy affinity), reported first.
     map_patches : callable
         ``map``-like engine for the refinement's patch problems (see :func:`refine_boundaries`).
+    memo : dict, optional
+        The proxy factorisations already made (see :func:`multinmf.factorize.factorize_for_k`).
 
     Returns
     -------
     Segmentation
     """
     timer = Timer()
-    k, problem, factors, proxy_labels = factorize_proxy(problems, k, params, timer)
+    k, problem, factors, proxy_labels = factorize_proxy(problems, k, params, timer, memo)
     with timer.stage("projection"):
         labels = proxy_labels[proxy.nearest]
         memberships = factors.memberships[:, proxy.nearest]
