@@ -18,6 +18,8 @@ __version__ = "0.1.0"
 _PUBLIC = {
     "segment": "api",
     "segment_many": "api",
+    "segment_nested": "api",
+    "NestedSegmentations": "api",
     "NMFSegmenter": "estimator",
     "SegmentationSolver": "api",
     "OutOfCoreSolver": "api",

@@ -30,7 +30,9 @@ class Level:
     k : int
         The number of segments asked for at this level.
     labels : (m,) int64 array
-        Region of every face, numbered by decreasing area.
+        Region of every face. The coarsest level is numbered by decreasing area; at a finer
+        level, the largest child of each region keeps its id and the other children take the
+        next ids, by decreasing area (so a part keeps its colour as it splits).
     parent : (r,) int64 array
         For each region, the region of the next coarser level that holds it (empty at the
         coarsest level).
@@ -81,7 +83,7 @@ def nest(flat: Mapping[int, np.ndarray], mesh: Mesh, graph: DualGraph, eta: floa
     Returns
     -------
     Hierarchy
-        One level per k. The finest level's labels are those of its flat segmentation; a coarser
+        One level per k. The finest level's regions are those of its flat segmentation; a coarser
         level has as many regions as its flat segmentation (or the regions of the level below
         it, if that has fewer; or one per connected component, if fewer cannot be reached).
     """
@@ -91,10 +93,30 @@ def nest(flat: Mapping[int, np.ndarray], mesh: Mesh, graph: DualGraph, eta: floa
     nested = {ks[-1]: number_by_area(np.asarray(flat[ks[-1]]), areas)}
     for finer, k in zip(ks[::-1], ks[-2::-1]):
         nested[k] = number_by_area(_merge_towards(nested[finer], np.asarray(flat[k]), areas, i, j), areas)
+    for coarser, k in zip(ks, ks[1:]):
+        nested[k] = _keep_parent_ids(nested[k], nested[coarser], areas)
     strength = _pair_strength(nested[ks[-1]], mesh, graph, eta, angular)
     levels = [Level(ks[0], nested[ks[0]], np.zeros(0, np.int64), np.zeros(0))]
     levels += [_level(k, nested[k], nested[coarser], strength, i, j) for coarser, k in zip(ks, ks[1:])]
     return Hierarchy(tuple(levels))
+
+
+def _keep_parent_ids(fine: np.ndarray, coarse: np.ndarray, areas: np.ndarray) -> np.ndarray:
+    """Renumber the regions of ``fine`` (nested in ``coarse``) so that the largest child of each
+    region keeps its id, and the other children take the next ids by decreasing area: a part
+    keeps its id, and its colour, as it splits."""
+    fine, n = dense_ids(fine)
+    area = np.bincount(fine, weights=areas, minlength=n)
+    parent = np.zeros(n, np.int64)
+    parent[fine] = coarse
+    by_area = np.lexsort((np.arange(n), -area))
+    first = np.zeros(n, bool)
+    first[by_area[np.unique(parent[by_area], return_index=True)[1]]] = True
+    new_id = np.empty(n, np.int64)
+    new_id[first] = parent[first]
+    others = by_area[~first[by_area]]
+    new_id[others] = int(coarse.max()) + 1 + np.arange(len(others))
+    return new_id[fine]
 
 
 def _merge_towards(regions: np.ndarray, target: np.ndarray, areas: np.ndarray, i: np.ndarray,

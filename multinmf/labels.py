@@ -122,7 +122,7 @@ def cut_bend_density(cut: np.ndarray, mesh: Mesh, graph: DualGraph, eta: float =
 
 
 def boundary_strengths(regions: np.ndarray, mesh: Mesh, graph: DualGraph, eta: float = ETA,
-                       angular: str = "angle") -> tuple[np.ndarray, np.ndarray]:
+                       angular: str = "angle") -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The strength of the boundary between every two adjacent regions.
 
     Parameters
@@ -140,6 +140,8 @@ def boundary_strengths(regions: np.ndarray, mesh: Mesh, graph: DualGraph, eta: f
     strength : (b,) float64 array
         The length-weighted mean of :func:`cut_bend_density` along each boundary (dimensionless;
         higher = a deeper concave crease).
+    length : (b,) float64 array
+        The length of each boundary (mesh units).
     """
     regions = np.asarray(regions, dtype=np.int64)
     i, j = graph.pairs.T
@@ -149,7 +151,7 @@ def boundary_strengths(regions: np.ndarray, mesh: Mesh, graph: DualGraph, eta: f
     pairs, boundary = np.unique(ends, axis=0, return_inverse=True)
     total = np.bincount(boundary.ravel(), weights=length, minlength=len(pairs))
     bend = np.bincount(boundary.ravel(), weights=density * length, minlength=len(pairs))
-    return pairs.reshape(-1, 2), np.divide(bend, total, out=np.zeros(len(pairs)), where=total > 0)
+    return pairs.reshape(-1, 2), np.divide(bend, total, out=np.zeros(len(pairs)), where=total > 0), total
 
 
 def weakest_boundary(regions: np.ndarray, mesh: Mesh, graph: DualGraph, eta: float = ETA,

@@ -42,7 +42,7 @@ def test_levels_that_already_nest_come_back_unchanged():
     assert [level.k for level in hierarchy.levels] == [2, 3, 6]
     for level in hierarchy.levels:
         assert rand_index_error(level.labels, flat[level.k]) == 0.0
-        np.testing.assert_array_equal(level.labels, number_by_area(flat[level.k], mesh.face_areas))
+    np.testing.assert_array_equal(hierarchy.levels[0].labels, number_by_area(flat[2], mesh.face_areas))
     _assert_nested(hierarchy)
 
 
@@ -88,7 +88,7 @@ def test_any_flat_levels_nest(fine, coarse, n_strips):
     flat = {6: split_disconnected(np.array(fine), graph), 3: np.array(coarse), 1: _strips(mesh, n_strips)}
     hierarchy = nest(flat, mesh, graph, eta=0.15, angular="angle")
     _assert_nested(hierarchy)
-    np.testing.assert_array_equal(hierarchy.levels[-1].labels, number_by_area(flat[6], mesh.face_areas))
+    assert rand_index_error(hierarchy.levels[-1].labels, flat[6]) == 0.0
     counts = [level.n_regions for level in hierarchy.levels]
     assert counts == sorted(counts)
     for level, finer in zip(hierarchy.levels, hierarchy.levels[1:]):
@@ -96,6 +96,9 @@ def test_any_flat_levels_nest(fine, coarse, n_strips):
         assert level.n_regions == max(min(target, finer.n_regions), 1)  # the grid is connected
         split = np.flatnonzero(np.isfinite(finer.split_strength))
         assert set(split) == {p for p in range(level.n_regions) if np.sum(finer.parent == p) > 1}
+        area = np.bincount(finer.labels, weights=mesh.face_areas)
+        for p in range(level.n_regions):  # the largest child keeps its parent's id
+            assert finer.parent[p] == p and area[p] == area[finer.parent == p].max()
 
 
 @pytest.fixture(scope="module")
@@ -107,7 +110,7 @@ def starfish_solver():
 def test_segment_nested_keeps_the_finest_level_and_nests(starfish_solver):
     nested = starfish_solver.segment_nested([6, 2, 4, 3])
     assert [r.n_segments for r in nested.segmentations] == [2, 3, 4, 6]
-    np.testing.assert_array_equal(nested.segmentations[-1].labels, starfish_solver.segment(6).labels)
+    assert rand_index_error(nested.segmentations[-1].labels, starfish_solver.segment(6).labels) == 0.0
     _assert_nested(nested.hierarchy)
     for result, level in zip(nested.segmentations, nested.hierarchy.levels):
         assert result.n_regions == level.n_regions == result.n_segments
@@ -121,7 +124,7 @@ def test_segment_nested_auto_nests_every_k_up_to_the_chosen_one(starfish_solver)
     chosen = starfish_solver.segment("auto").n_segments
     nested = starfish_solver.segment_nested(["auto"])
     assert [r.n_segments for r in nested.segmentations] == list(range(2, chosen + 1)) or chosen == 2
-    np.testing.assert_array_equal(nested.segmentations[-1].labels, starfish_solver.segment(chosen).labels)
+    assert rand_index_error(nested.segmentations[-1].labels, starfish_solver.segment(chosen).labels) == 0.0
     _assert_nested(nested.hierarchy)
     with pytest.raises(Exception, match="alone"):
         starfish_solver.segment_nested(["auto", 4])

@@ -1,0 +1,191 @@
+"""Choosing k by itself (``-k auto``): which rule lands in the humans' range, on held-out models?
+
+For every model, the proxy is segmented for every k of 2..12 as the pipeline does
+(:func:`multinmf.multires.factorize_proxy`, default parameters); each segmentation's regions give
+features (:func:`multinmf.labels.boundary_strengths`: the weakest boundary, the length-weighted
+20 % quantile of the boundary strengths, and :func:`multinmf.labels.cut_concavity`, their mean), and
+its labels carried to the full mesh (nearest proxy face + region post-processing, no boundary
+refinement) are scored against every human segmentation (Rand index error). A rule maps a
+model's features to a k. Three families, each with one parameter:
+
+* ``argmax``: the k maximising feature(k) * k ** p;
+* ``largest``: the largest k whose feature is at least t;
+* ``first drop``: the k before the first k whose feature falls under t;
+
+plus the old eigengap of the proxy's normalised affinity, every constant k, and the oracle
+(the best k of each model). The parameter of each family is chosen on the **choice half** (the
+first model of each category in ``models.tsv``) to maximise ``in range - 2 * RI`` (``in range``:
+the fraction of models whose region count lies within their human segment counts), and
+confirmed on the **held-out half** (the other models). Writes ``auto_k.md``.
+
+The region counts and RI here are of the projected proxy labels; ``multinmf evaluate -k auto``
+scores the whole pipeline (with refinement) and is what the README reports.
+
+Usage::
+
+    python experiments/auto_k.py [--models 1,21] [--cache DIR] [--jobs 2]
+"""
+
+from __future__ import annotations
+
+import pickle
+import sys
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import common  # noqa: E402
+
+from multinmf.api import SegmentationSolver  # noqa: E402
+from multinmf.factorize import AUTO_K_MAX, AUTO_K_POWER  # noqa: E402
+from multinmf.formats import load_mesh  # noqa: E402
+from multinmf.graph import dual_graph  # noqa: E402
+from multinmf.labels import boundary_strengths, cut_concavity, finalize_labels, split_disconnected  # noqa: E402
+from multinmf.metrics import rand_index_error  # noqa: E402
+from multinmf.multires import factorize_proxy  # noqa: E402
+from multinmf.progress import Timer  # noqa: E402
+from multinmf.spectral import eigengap_k  # noqa: E402
+
+KS = range(2, AUTO_K_MAX + 1)
+FEATURES = ("weakest", "q20", "mean")
+FAMILIES = {"argmax": np.round(np.arange(-0.5, 2.001, 0.05), 2),
+            "largest": np.round(np.arange(0.5, 3.001, 0.05), 2),
+            "first drop": np.round(np.arange(0.5, 3.001, 0.05), 2)}
+
+
+def model_features(model: common.Model) -> dict[str, Any]:
+    """Per k: the features, the projected labels' region count and RI error against the humans."""
+    mesh = load_mesh(model.mesh_path)
+    humans = common.human_labels(model, mesh, strict=False)
+    solver = SegmentationSolver(mesh, progress=False)
+    problems = solver.problems
+    nearest = solver.proxy.nearest if solver.proxy.decimated else np.arange(mesh.n_faces)
+    graph = solver.graph
+    rows = {}
+    for k in KS:
+        _, problem, _, proxy_labels = factorize_proxy(problems, k, solver.params, Timer())
+        regions = split_disconnected(proxy_labels, problem.graph)
+        _, strength, length = boundary_strengths(regions, problem.mesh, problem.graph, solver.params.eta,
+                                                 solver.params.angular)
+        labels = mesh.to_source(finalize_labels(proxy_labels[nearest], mesh, graph))
+        rows[k] = {"weakest": float(strength.min()) if len(strength) else 0.0,
+                   "q20": _low_quantile(strength, length, 0.2),
+                   "mean": cut_concavity(regions, problem.mesh, problem.graph, solver.params.eta, solver.params.angular),
+                   "regions": int(labels.max()) + 1,
+                   "ri": float(np.mean([rand_index_error(labels, h) for h in humans]))}
+    counts = common.segment_counts(humans)
+    eigengap = eigengap_k(problems[0].affinity, k_max=AUTO_K_MAX)
+    return {"id": model.id, "category": model.category, "counts": counts, "k": rows, "eigengap": eigengap}
+
+
+def _low_quantile(strength: np.ndarray, length: np.ndarray, q: float) -> float:
+    """The strength under which a fraction ``q`` of the boundary length lies."""
+    if not len(strength):
+        return 0.0
+    order = np.argsort(strength)
+    share = np.cumsum(length[order]) / length.sum()
+    return float(strength[order][min(np.searchsorted(share, q), len(order) - 1)])
+
+
+def rule(family: str, feature: str, value: float) -> Callable[[dict], int]:
+    """A model's features -> its k."""
+    def pick(features: dict) -> int:
+        f = {k: features["k"][k][feature] for k in KS}
+        if family == "argmax":
+            return max(KS, key=lambda k: f[k] * k ** value)
+        if family == "largest":
+            return max((k for k in KS if f[k] >= value), default=KS[0])
+        k = KS[0]
+        while k + 1 in f and f[k + 1] >= value:
+            k += 1
+        return k
+    return pick
+
+
+def outcome(models: list[dict], pick: Callable[[dict], int]) -> tuple[float, float]:
+    """(fraction of models whose region count is in the human range, mean RI error); NaN for none."""
+    if not models:
+        return float("nan"), float("nan")
+    hits, errors = [], []
+    for features in models:
+        row = features["k"][pick(features)]
+        hits.append(min(features["counts"]) <= row["regions"] <= max(features["counts"]))
+        errors.append(row["ri"])
+    return float(np.mean(hits)), float(np.mean(errors))
+
+
+def merit(result: tuple[float, float]) -> float:
+    return result[0] - 2 * result[1]
+
+
+def report(models: list[dict]) -> str:
+    first = {}
+    for features in models:
+        first.setdefault(features["category"], features["id"])
+    choice = [m for m in models if m["id"] in first.values()]
+    held = [m for m in models if m["id"] not in first.values()]
+
+    def row(name: str, pick: Callable[[dict], int]) -> list:
+        results = [outcome(group, pick) for group in (choice, held, models)]
+        return [name, *[v for r in results for v in r]]
+
+    rows = []
+    for family, values in FAMILIES.items():
+        for feature in FEATURES:
+            best = max(values, key=lambda v: merit(outcome(choice, rule(family, feature, v))))
+            rows.append(row(f"{family} {feature} ({'p' if family == 'argmax' else 't'} = {best:g})",
+                            rule(family, feature, best)))
+    rows.append(row("eigengap (the old -k auto)", lambda m: m["eigengap"]))
+    rows.append(row(f"**default: argmax weakest (p = {AUTO_K_POWER:g})**", rule("argmax", "weakest", AUTO_K_POWER)))
+    rows += [row(f"constant k = {k}", lambda m, k=k: k) for k in KS]
+    rows.append(row("oracle (each model's best k)", lambda m: min(KS, key=lambda k: m["k"][k]["ri"])))
+    header = ["rule", "choice: in range", "choice: RI", "held out: in range", "held out: RI", "all: in range", "all: RI"]
+
+    default = rule("argmax", "weakest", AUTO_K_POWER)
+    per_category = []
+    for category in dict.fromkeys(m["category"] for m in models):
+        group = [m for m in models if m["category"] == category]
+        per_category.append([category, ", ".join(str(m["k"][default(m)]["regions"]) for m in group),
+                             ", ".join(f"{min(m['counts'])}-{max(m['counts'])}" for m in group),
+                             ", ".join(str(m["eigengap"]) for m in group), outcome(group, default)[1]])
+    return "\n".join([
+        "# Choosing k: rules on held-out models\n",
+        common.provenance(),
+        f"{len(models)} models: choice half {len(choice)} (the first model of each category), held-out half "
+        f"{len(held)}. Region counts and RI error of the projected proxy labels (no refinement), against every "
+        "human segmentation. Each family's parameter maximises `in range - 2 RI` on the choice half.\n",
+        common.markdown_table(header, rows, digits=[0, 2, 3, 2, 3, 2, 3]),
+        "\n## The default rule per category\n",
+        common.markdown_table(["category", "regions (auto)", "human counts", "eigengap k", "RI"], per_category,
+                              digits=[0, 0, 0, 0, 3]),
+    ]) + "\n"
+
+
+def main() -> None:
+    parser = common.base_parser(__doc__.splitlines()[0], seeds=1, jobs=True,
+                                models_help="comma-separated model ids (default: all)")
+    parser.add_argument("--cache", type=Path, default=common.cache_dir() / "auto_k",
+                        help="per-model features are kept here, keyed by the package's code")
+    args = parser.parse_args()
+    models = common.load_models(common.parse_ids(args.models), args.psb)
+    args.cache.mkdir(parents=True, exist_ok=True)
+    fingerprint = common.CodeSnapshot.take().fingerprint
+
+    def cached(model: common.Model) -> dict:
+        path = args.cache / f"{model.id}_{fingerprint}.pkl"
+        if path.is_file():
+            return pickle.loads(path.read_bytes())
+        features = model_features(model)
+        path.write_bytes(pickle.dumps(features))
+        common.log(f"model {model.id} ({model.category}) done")
+        return features
+
+    with common.limit_threads(1):
+        features = common.run_parallel(cached, models, args.jobs)
+    common.write_markdown(args.out / "auto_k.md", report(features))
+
+
+if __name__ == "__main__":
+    main()
