@@ -15,8 +15,9 @@ model's features to a k. Three families, each with one parameter:
 plus the old eigengap of the proxy's normalised affinity, every constant k, and the oracle
 (the best k of each model). The parameter of each family is chosen on the **choice half** (the
 first model of each category in ``models.tsv``) to maximise ``in range - 2 * RI`` (``in range``:
-the fraction of models whose region count lies within their human segment counts), and
-confirmed on the **held-out half** (the other models). Writes ``auto_k.md``.
+the fraction of models whose region count lies within their human segment counts) averaged over
+the value and the two grid values on either side (so a lucky spike does not win over a plateau),
+and confirmed on the **held-out half** (the other models). Writes ``auto_k.md``.
 
 The region counts and RI here are of the projected proxy labels; ``multinmf evaluate -k auto``
 scores the whole pipeline (with refinement) and is what the README reports.
@@ -120,6 +121,15 @@ def merit(result: tuple[float, float]) -> float:
     return result[0] - 2 * result[1]
 
 
+def best_value(family: str, feature: str, models: list[dict], reach: int = 2) -> float:
+    """The grid value of ``family`` whose merit on ``models``, averaged with ``reach`` grid values
+    either side, is highest."""
+    values = FAMILIES[family]
+    merits = np.array([merit(outcome(models, rule(family, feature, v))) for v in values])
+    smoothed = [merits[max(0, n - reach):n + reach + 1].mean() for n in range(len(values))]
+    return float(values[int(np.argmax(smoothed))])
+
+
 def report(models: list[dict]) -> str:
     first = {}
     for features in models:
@@ -132,9 +142,9 @@ def report(models: list[dict]) -> str:
         return [name, *[v for r in results for v in r]]
 
     rows = []
-    for family, values in FAMILIES.items():
+    for family in FAMILIES:
         for feature in FEATURES:
-            best = max(values, key=lambda v: merit(outcome(choice, rule(family, feature, v))))
+            best = best_value(family, feature, choice)
             rows.append(row(f"{family} {feature} ({'p' if family == 'argmax' else 't'} = {best:g})",
                             rule(family, feature, best)))
     rows.append(row("eigengap (the old -k auto)", lambda m: m["eigengap"]))
@@ -155,7 +165,8 @@ def report(models: list[dict]) -> str:
         common.provenance(),
         f"{len(models)} models: choice half {len(choice)} (the first model of each category), held-out half "
         f"{len(held)}. Region counts and RI error of the projected proxy labels (no refinement), against every "
-        "human segmentation. Each family's parameter maximises `in range - 2 RI` on the choice half.\n",
+        "human segmentation. Each family's parameter maximises `in range - 2 RI` on the choice half, averaged "
+        "over the value and two grid values either side.\n",
         common.markdown_table(header, rows, digits=[0, 2, 3, 2, 3, 2, 3]),
         "\n## The default rule per category\n",
         common.markdown_table(["category", "regions (auto)", "human counts", "eigengap k", "RI"], per_category,

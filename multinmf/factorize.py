@@ -21,7 +21,7 @@ from .progress import progress_bar
 #: benchmark model per category and confirmed on the other two (experiments/README.md, "-k auto").
 AUTO_K = "auto"
 AUTO_K_MAX = 12
-AUTO_K_POWER = 0.6
+AUTO_K_POWER = 0.7
 #: NMF of a multires proxy, where ``tol`` is left to the solver: its labels only start the
 #: boundary refinement at full resolution, so the iterations stop at a relative objective
 #: decrease of 0.3 % (about 60 % of the solver's 1e-3 iterations; 1e-2 moved some models' labels)
