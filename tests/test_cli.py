@@ -207,9 +207,11 @@ def test_k_lists_and_auto_are_accepted_by_segment_and_batch():
     for command in ("segment", "batch"):
         argv = [a for a in SUBCOMMAND_ARGS[command] if a != "3"]
         k_at = argv.index("-k") + 1
-        for text, ks in (("4,6,8", [4, 6, 8]), ("auto", ["auto"])):
+        for text, ks in (("4,6,8", [4, 6, 8]), ("auto", ["auto"]), ("2..5", [2, 3, 4, 5]),
+                         ("2..3,6,8..9", [2, 3, 6, 8, 9]), ("7..7", [7])):
             assert parser.parse_args([command, *argv[:k_at], text, *argv[k_at:]]).k == ks
     assert parser.parse_args(["evaluate", "--psb", "p", "-k", "auto"]).k == "auto"
+    assert parser.parse_args(["evaluate", "--psb", "p", "-k", "mode", "--hierarchical"]).hierarchical
 
 
 def _stderr_of(args: list[str], terminal: bool) -> str:

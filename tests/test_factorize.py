@@ -55,3 +55,33 @@ def test_an_explicit_tolerance_holds_on_the_proxy():
     assert tight.n_iter > factorize(problem, shape.n_parts, Params(resolution="multires")).n_iter
     last = tight.objective[-2:]
     assert abs(last[0] - last[1]) <= 1e-4 * last[0] or tight.n_iter == 200
+
+
+def test_auto_k_finds_the_parts_of_a_table_and_matches_its_k():
+    """-k auto on a table (four legs and a top) chooses 5, with the labels of -k 5."""
+    from multinmf import SegmentationSolver
+
+    shape = datasets.make("table", 2000)
+    solver = SegmentationSolver(shape.vertices, shape.faces, progress=False)
+    chosen = solver.segment("auto")
+    assert chosen.n_segments == shape.n_parts == 5
+    np.testing.assert_array_equal(chosen.labels, solver.segment(5).labels)
+    assert "choose_k" in chosen.timings
+
+
+def test_weakest_boundary_and_strengths():
+    """Regions of a table: the legs' boundaries with the top follow concave creases (strong);
+    a cut through the middle of the top runs across flat surface (weak)."""
+    from multinmf.graph import dual_graph
+    from multinmf.labels import boundary_strengths, weakest_boundary
+
+    shape = datasets.make("table", 2000)
+    mesh = as_mesh(shape.vertices, shape.faces)
+    graph = dual_graph(mesh)
+    parts = np.asarray(shape.labels)
+    pairs, strength, length = boundary_strengths(parts, mesh, graph)
+    assert len(pairs) == 4 and strength.min() > 2.0 and (length > 0).all()
+    top = np.bincount(parts).argmax()
+    halves = np.where((parts == top) & (mesh.face_centroids[:, 0] > np.median(mesh.face_centroids[:, 0])), 99, parts)
+    assert weakest_boundary(halves, mesh, graph) < 0.5 < strength.min()
+    assert weakest_boundary(np.zeros(mesh.n_faces, int), mesh, graph) == 0.0

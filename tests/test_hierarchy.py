@@ -103,7 +103,7 @@ def test_any_flat_levels_nest(fine, coarse, n_strips):
 
 @pytest.fixture(scope="module")
 def starfish_solver():
-    shape = datasets.make("starfish", 2500)
+    shape = datasets.make("starfish", 2000)
     return SegmentationSolver(shape.vertices, shape.faces, progress=False)
 
 
@@ -122,8 +122,9 @@ def test_segment_nested_keeps_the_finest_level_and_nests(starfish_solver):
 
 def test_segment_nested_auto_nests_every_k_up_to_the_chosen_one(starfish_solver):
     chosen = starfish_solver.segment("auto").n_segments
+    assert chosen == 6  # five arms and the body
     nested = starfish_solver.segment_nested(["auto"])
-    assert [r.n_segments for r in nested.segmentations] == list(range(2, chosen + 1)) or chosen == 2
+    assert [r.n_segments for r in nested.segmentations] == list(range(2, chosen + 1))
     assert rand_index_error(nested.segmentations[-1].labels, starfish_solver.segment(chosen).labels) == 0.0
     _assert_nested(nested.hierarchy)
     with pytest.raises(Exception, match="alone"):
