@@ -51,9 +51,12 @@ evaluate: install
 	$(BIN)/multinmf evaluate --psb $(MULTINMF_DATA)/psb --method spectral --out experiments/results/evaluate_spectral
 	$(BIN)/multinmf evaluate --psb $(MULTINMF_DATA)/psb --method spectral --affinity gaussian --out experiments/results/evaluate_spectral_gaussian
 	$(BIN)/multinmf evaluate --psb $(MULTINMF_DATA)/psb --method nmf -k auto --out experiments/results/evaluate_nmf_auto
+	$(BIN)/multinmf evaluate --psb $(MULTINMF_DATA)/psb --method nmf -k mode --out experiments/results/evaluate_nmf_mode
+	$(BIN)/multinmf evaluate --psb $(MULTINMF_DATA)/psb --method nmf --hierarchical --out experiments/results/evaluate_nmf_hierarchical
 	$(BIN)/multinmf evaluate --psb $(MULTINMF_DATA)/psb --method nmf --affinity gaussian --out experiments/results/evaluate_nmf_gaussian
 
 experiments: install
+	$(BIN)/python experiments/auto_k.py
 	$(BIN)/python experiments/multires_agreement.py
 	$(BIN)/python experiments/refinement.py
 	$(BIN)/python experiments/nmf_vs_spectral.py
