@@ -308,16 +308,27 @@ def crease_patches(mesh: Mesh, graph: DualGraph, angle: float = CREASE_ANGLE) ->
     return count, patch, smooth
 
 
-def snap_to_creases(labels: np.ndarray, mesh: Mesh, graph: DualGraph, reach: float) -> np.ndarray:
+def cad_patches(mesh: Mesh, graph: DualGraph) -> tuple[int, np.ndarray, np.ndarray] | None:
+    """The crease patches of a CAD part (:func:`crease_patches`), or None when the mesh is not one:
+    fewer than two patches, or a largest patch over :data:`MAX_PATCH_FRACTION` of the area (scans,
+    figures: one smooth surface)."""
+    n_patches, patch, smooth = crease_patches(mesh, graph)
+    area = mesh.face_areas
+    if n_patches < 2 or np.bincount(patch, weights=area).max() > MAX_PATCH_FRACTION * area.sum():
+        return None
+    return n_patches, patch, smooth
+
+
+def snap_to_creases(labels: np.ndarray, mesh: Mesh, graph: DualGraph, reach: float,
+                    cad: tuple[int, np.ndarray, np.ndarray] | None = None) -> np.ndarray:
     """On a mesh made of patches between sharp creases, move boundaries that run beside a crease
     onto it.
 
     A label's part of a patch that lies wholly within ``reach`` of the patch's creases (a sliver
     left by the projection beside the crease where the cut belongs) takes the patch's majority
     label. Parts reaching further into a patch are real cuts and stay: a patch may hold a smooth
-    concave fillet, which the minima rule cuts. Nothing changes on a mesh whose largest crease
-    patch holds more than :data:`MAX_PATCH_FRACTION` of the area (scans, figures: one smooth
-    surface), nor when snapping would lose more than one label.
+    concave fillet, which the minima rule cuts. Nothing changes on a mesh that is not a CAD part
+    (:func:`cad_patches`), nor when snapping would lose more than one label.
 
     Parameters
     ----------
@@ -325,16 +336,19 @@ def snap_to_creases(labels: np.ndarray, mesh: Mesh, graph: DualGraph, reach: flo
     mesh, graph : Mesh, DualGraph
     reach : float
         Length (mesh units): how far from a crease a sliver may reach, e.g. the refinement band.
+    cad : tuple, optional
+        :func:`cad_patches` of the mesh, when already computed.
 
     Returns
     -------
     (m,) int64 array
     """
     labels = np.asarray(labels, dtype=np.int64)
-    n_patches, patch, smooth = crease_patches(mesh, graph)
-    area = mesh.face_areas
-    if n_patches < 2 or np.bincount(patch, weights=area).max() > MAX_PATCH_FRACTION * area.sum():
+    cad = cad_patches(mesh, graph) if cad is None else cad
+    if cad is None:
         return labels
+    n_patches, patch, smooth = cad
+    area = mesh.face_areas
     dense, n_labels = dense_ids(labels)
     votes = sp.coo_matrix((area, (patch, dense)), shape=(n_patches, n_labels)).toarray()
     majority = np.argmax(votes, axis=1)[patch]

@@ -20,7 +20,7 @@ from .affinity import PROXY_ADVICE, AffinityProblem, prepare_affinities
 from .decimate import decimate_parts
 from .factorize import Factorization, best_factorization, resolve_k
 from .graph import DualGraph
-from .labels import absorb_fragments, argmax_labels, finalize_labels, snap_to_creases
+from .labels import absorb_fragments, argmax_labels, cad_patches, finalize_labels, snap_to_creases
 from .mesh import Mesh
 from .params import Params
 from .progress import Timer
@@ -245,14 +245,16 @@ def segment_with_proxy(mesh: Mesh, graph: DualGraph, proxy: Proxy, problems: Seq
         labels = proxy_labels[proxy.nearest]
         memberships = factors.memberships[:, proxy.nearest]
     band_faces = 0
+    with timer.stage("creases"):
+        cad = cad_patches(mesh, graph) if params.snap_creases else None
     if params.refine and k > 1:
         with timer.stage("refine"):
             patch_params = replace(params, affinity=problem.kind)  # patch NMF: the chosen affinity
             labels, memberships, band_faces = refine_boundaries(mesh, graph, labels, memberships, proxy.edge_length,
-                                                                patch_params, map_patches)
+                                                                patch_params, map_patches, cad)
     with timer.stage("labels"):
-        if params.snap_creases:
-            labels = snap_to_creases(labels, mesh, graph, params.band_width * proxy.edge_length)
+        if cad is not None:
+            labels = snap_to_creases(labels, mesh, graph, params.band_width * proxy.edge_length, cad)
         labels = finalize_labels(labels, mesh, graph, split=params.split_regions,
                                  min_region_fraction=params.min_region_fraction)
     info = {"proxy_faces": proxy.mesh.n_faces, "proxy_edge_length": proxy.edge_length,

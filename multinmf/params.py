@@ -131,7 +131,8 @@ class Params:
                                  flag="--seed")
     split_regions: bool = _switch(True, "split labels into connected regions")
     snap_creases: bool = _switch(True, "multires, on meshes made of patches between sharp creases (CAD "
-                                 "parts): move boundaries that run beside a crease onto it")
+                                 "parts): move boundaries that run beside a crease or across a patch "
+                                 "(not along a fillet) onto the creases")
     min_region_fraction: float = _number(
         MIN_REGION_FRACTION, "merge regions smaller than this fraction of the surface area into a neighbour; "
         "components below it are left out of the proxy", check_unit_interval, PREPARE)
