@@ -15,7 +15,7 @@ import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components, dijkstra
 from scipy.spatial import cKDTree
 
-from .graph import CREASE_ANGLE, ETA, DualGraph, local_distances, shared_edge_lengths
+from .graph import CREASE_ANGLE, ETA, DualGraph, edge_bend, local_distances, shared_edge_lengths
 from .mesh import Mesh, dense_ids
 
 #: Default smallest region, as a fraction of the surface area (the pipeline's
@@ -361,6 +361,84 @@ def snap_to_creases(labels: np.ndarray, mesh: Mesh, graph: DualGraph, reach: flo
     if len(np.unique(snapped)) < n_labels - 1:
         return labels
     return np.unique(labels)[snapped]
+
+
+def soft_crease_turn(mesh: Mesh, graph: DualGraph, smooth: np.ndarray, points: np.ndarray,
+                     among: np.ndarray, radius: float, eta: float) -> np.ndarray:
+    """How much the surface turns within ``radius`` of each point through bends below the crease
+    angle (fillets), in radians.
+
+    The bends ``eta_ij θ_ij`` (:func:`multinmf.graph.edge_bend`, angle) of the ``among`` pairs inside
+    a patch (``smooth``) are summed times their edge lengths with the weight ``1 - (d / r)²`` at their
+    edge midpoints' distance ``d`` from the point, and scaled so that a straight bend through the
+    point, of any width below ``r``, gives its angle: ``3π r / 8`` over the kernel's integral
+    ``π r² / 2``.
+
+    Parameters
+    ----------
+    mesh, graph : Mesh, DualGraph
+    smooth : (e,) bool array
+        Pairs inside a crease patch (:func:`crease_patches`).
+    points : (q, 3) float array
+    among : (a,) int array
+        Pair ids whose bends count (e.g. the refinement band's).
+    radius : float
+        Mesh units.
+    eta : float
+        Weight of convex bends (concave ones weigh 1).
+
+    Returns
+    -------
+    (q,) float64 array
+    """
+    pairs = among[smooth[among]]
+    ends = mesh.vertices[graph.edge_vertices[pairs]]
+    bend = edge_bend(mesh, graph.pairs[pairs], eta, "angle") * np.linalg.norm(ends[:, 0] - ends[:, 1], axis=1)
+    near = cKDTree(points).sparse_distance_matrix(cKDTree(ends.mean(axis=1)), radius, output_type="ndarray")
+    weight = 1.0 - (near["v"] / radius) ** 2
+    summed = np.bincount(near["i"], weights=weight * bend[near["j"]], minlength=len(points))
+    return summed / (0.5 * np.pi * radius**2) * (3 * np.pi * radius / 8)
+
+
+def loose_patches(mesh: Mesh, graph: DualGraph, labels: np.ndarray, cad: tuple[int, np.ndarray, np.ndarray],
+                  among: np.ndarray, radius: float, eta: float) -> np.ndarray:
+    """Faces of the crease patches that a boundary crosses without following a soft crease.
+
+    A boundary inside a patch follows a soft crease (a fillet, which the minima rule cuts: a boss
+    on a base) when the surface turns by more than :data:`multinmf.graph.CREASE_ANGLE` within
+    ``radius`` of it (:func:`soft_crease_turn`, averaged over the patch's boundary length);
+    otherwise it belongs on the patch's creases.
+
+    Parameters
+    ----------
+    mesh, graph : Mesh, DualGraph
+    labels : (m,) int array
+    cad : tuple
+        :func:`cad_patches` of the mesh.
+    among : (a,) int array
+        Pair ids near the boundaries (the bends counted).
+    radius : float
+        Mesh units, e.g. the proxy's edge length.
+    eta : float
+        Weight of convex bends.
+
+    Returns
+    -------
+    (m,) bool array
+    """
+    n_patches, patch, smooth = cad
+    i, j = graph.pairs.T
+    inner = np.flatnonzero(smooth & (labels[i] != labels[j]))
+    if len(inner) == 0:
+        return np.zeros(mesh.n_faces, dtype=bool)
+    ends = mesh.vertices[graph.edge_vertices[inner]]
+    length = np.linalg.norm(ends[:, 0] - ends[:, 1], axis=1)
+    turn = soft_crease_turn(mesh, graph, smooth, ends.mean(axis=1), among, radius, eta)
+    where = patch[i[inner]]
+    total = np.bincount(where, weights=length, minlength=n_patches)
+    mean_turn = np.bincount(where, weights=turn * length, minlength=n_patches) / np.maximum(total, np.finfo(float).tiny)
+    loose = (total > 0) & (mean_turn <= np.radians(CREASE_ANGLE))
+    return loose[patch]
 
 
 def distance_from_creases(mesh: Mesh, graph: DualGraph, smooth: np.ndarray, limit: float) -> np.ndarray:

@@ -8,7 +8,8 @@ band is fixed).
 On a CAD part (:func:`multinmf.labels.cad_patches`), a projected boundary that runs across a
 crease patch without following a soft crease (a fillet) belongs on the patch's creases: such
 patches join the band whole, and cutting across them costs :data:`CAD_CUT_CONTRAST` times more,
-so the cut moves onto their creases, where it costs almost nothing (:func:`loose_patches`).
+so the cut moves onto their creases, where it costs almost nothing
+(:func:`multinmf.labels.loose_patches`).
 
 On a mesh much denser than the proxy the band holds a third of the faces, so the cut runs
 coarse to fine (``multilevel``): first over groups of faces (grid cells, split at creases), then
@@ -34,8 +35,9 @@ from scipy.spatial import cKDTree
 
 from .affinity import prepare_affinity
 from .decimate import decimate
-from .graph import CREASE_ANGLE, DualGraph, edge_bend
+from .graph import DualGraph, edge_bend
 from .graphcut import alpha_expansion_by_parts, coarsen_potts
+from .labels import loose_patches
 from .mesh import Mesh
 from .nmf import MEMBERSHIP_EPS, normalize_memberships, sparse_nmf
 from .progress import bar
@@ -63,7 +65,7 @@ LEVEL_BAND_CELLS = 2.0
 #: creases, the coarse cut missed the cheap crease paths and landed elsewhere: 5 % of the 10.65M
 #: mesh's faces changed; with this split its labels and the 1.1M bunny's equal the single level's).
 CREASE_SPLIT = 0.75
-#: On a CAD part, cutting across a loose crease patch (see :func:`loose_patches`) costs this many
+#: On a CAD part, cutting across a loose crease patch (:func:`multinmf.labels.loose_patches`) costs this many
 #: times the smoothness elsewhere: a cut then crosses a patch only where the memberships on both
 #: sides are far more certain than the projection's boundary zone (fandisk, k = 4..8: 30 left
 #: 4-6 % of the boundary length off the creases, 100 at most 5 %, 200 lost a region at k = 6 and 8).
@@ -212,84 +214,6 @@ def patch_problems(mesh: Mesh, labels: np.ndarray, memberships: np.ndarray, patc
         yield faces, present, problem
 
 
-def soft_crease_turn(mesh: Mesh, graph: DualGraph, smooth: np.ndarray, points: np.ndarray,
-                     among: np.ndarray, radius: float, eta: float) -> np.ndarray:
-    """How much the surface turns within ``radius`` of each point through bends below the crease
-    angle (fillets), in radians.
-
-    The bends ``eta_ij θ_ij`` (:func:`multinmf.graph.edge_bend`, angle) of the ``among`` pairs inside
-    a patch (``smooth``) are summed times their edge lengths with the weight ``1 - (d / r)²`` at their
-    edge midpoints' distance ``d`` from the point, and scaled so that a straight bend through the
-    point, of any width below ``r``, gives its angle: ``3π r / 8`` over the kernel's integral
-    ``π r² / 2``.
-
-    Parameters
-    ----------
-    mesh, graph : Mesh, DualGraph
-    smooth : (e,) bool array
-        Pairs inside a crease patch (:func:`multinmf.labels.crease_patches`).
-    points : (q, 3) float array
-    among : (a,) int array
-        Pair ids whose bends count (e.g. the refinement band's).
-    radius : float
-        Mesh units.
-    eta : float
-        Weight of convex bends (concave ones weigh 1).
-
-    Returns
-    -------
-    (q,) float64 array
-    """
-    pairs = among[smooth[among]]
-    ends = mesh.vertices[graph.edge_vertices[pairs]]
-    bend = edge_bend(mesh, graph.pairs[pairs], eta, "angle") * np.linalg.norm(ends[:, 0] - ends[:, 1], axis=1)
-    near = cKDTree(points).sparse_distance_matrix(cKDTree(ends.mean(axis=1)), radius, output_type="ndarray")
-    weight = 1.0 - (near["v"] / radius) ** 2
-    summed = np.bincount(near["i"], weights=weight * bend[near["j"]], minlength=len(points))
-    return summed / (0.5 * np.pi * radius**2) * (3 * np.pi * radius / 8)
-
-
-def loose_patches(mesh: Mesh, graph: DualGraph, labels: np.ndarray, cad: tuple[int, np.ndarray, np.ndarray],
-                  among: np.ndarray, radius: float, eta: float) -> np.ndarray:
-    """Faces of the crease patches that a boundary crosses without following a soft crease.
-
-    A boundary inside a patch follows a soft crease (a fillet, which the minima rule cuts: a boss
-    on a base) when the surface turns by more than :data:`multinmf.graph.CREASE_ANGLE` within
-    ``radius`` of it (:func:`soft_crease_turn`, averaged over the patch's boundary length);
-    otherwise it belongs on the patch's creases.
-
-    Parameters
-    ----------
-    mesh, graph : Mesh, DualGraph
-    labels : (m,) int array
-    cad : tuple
-        :func:`multinmf.labels.cad_patches` of the mesh.
-    among : (a,) int array
-        Pair ids near the boundaries (the bends counted).
-    radius : float
-        Mesh units, e.g. the proxy's edge length.
-    eta : float
-        Weight of convex bends.
-
-    Returns
-    -------
-    (m,) bool array
-    """
-    n_patches, patch, smooth = cad
-    i, j = graph.pairs.T
-    inner = np.flatnonzero(smooth & (labels[i] != labels[j]))
-    if len(inner) == 0:
-        return np.zeros(mesh.n_faces, dtype=bool)
-    ends = mesh.vertices[graph.edge_vertices[inner]]
-    length = np.linalg.norm(ends[:, 0] - ends[:, 1], axis=1)
-    turn = soft_crease_turn(mesh, graph, smooth, ends.mean(axis=1), among, radius, eta)
-    where = patch[i[inner]]
-    total = np.bincount(where, weights=length, minlength=n_patches)
-    mean_turn = np.bincount(where, weights=turn * length, minlength=n_patches) / np.maximum(total, np.finfo(float).tiny)
-    loose = (total > 0) & (mean_turn <= np.radians(CREASE_ANGLE))
-    return loose[patch]
-
-
 def boundary_weights(mesh: Mesh, graph: DualGraph, pairs: np.ndarray, edge_vertices: np.ndarray,
                      scale: float, eta: float) -> tuple[np.ndarray, np.ndarray]:
     """Cost of cutting each pair, in two factors: edge length / ``scale``, and ``exp(-bend / its mean)``.
@@ -320,7 +244,7 @@ def smooth_boundaries(mesh: Mesh, graph: DualGraph, labels: np.ndarray, membersh
     Data cost of face f taking label l: ``-log(max(memberships[l, f], eps)) * area_f / scale^2``;
     smoothness: ``smoothing`` times the product of :func:`boundary_weights` for neighbours with
     different labels, and times :data:`CAD_CUT_CONTRAST` between two ``loose`` faces ((m,) bool,
-    :func:`loose_patches`).
+    :func:`multinmf.labels.loose_patches`).
     Both are per unit of surface at the proxy's scale, so the balance does not depend on the
     full mesh's density. The band's connected parts are independent cuts, solved through
     ``map_patches`` (see :func:`refine_boundaries`).
@@ -462,7 +386,7 @@ def refine_boundaries(mesh: Mesh, graph: DualGraph, labels: np.ndarray, membersh
         inputs, so any engine (e.g. :class:`multinmf.cluster.ClusterMap` on Dask) gives the same
         labels as the default ``map``.
     cad : tuple, optional
-        :func:`multinmf.labels.cad_patches` of a CAD part: its loose patches (:func:`loose_patches`)
+        :func:`multinmf.labels.cad_patches` of a CAD part: its loose patches (:func:`multinmf.labels.loose_patches`)
         join the band and are cut across at :data:`CAD_CUT_CONTRAST` times the cost.
 
     Returns

@@ -3,7 +3,7 @@
 import numpy as np
 
 from multinmf.graph import dual_graph
-from multinmf.labels import (finalize_labels, merge_small_regions, number_by_area, pieces_per_label,
+from multinmf.labels import (cad_patches, finalize_labels, merge_small_regions, number_by_area, pieces_per_label,
                              shared_edge_lengths, snap_to_creases, split_disconnected)
 from multinmf.mesh import from_arrays
 
@@ -101,3 +101,14 @@ def test_smooth_surfaces_and_label_losses_are_left_alone():
     strips = np.select([(side == 0) & (y > 0.3), (side == 0) & (y < -0.3), (side == 0) & (z > 0.3)],
                        [10, 11, 12], side)  # three labels living only in slivers: snapping would lose them
     np.testing.assert_array_equal(snap_to_creases(strips, box, dual_graph(box), reach=0.3), strips)
+
+
+def test_cad_parts_are_meshes_of_small_crease_patches():
+    import trimesh
+
+    box = _fine_box()
+    count, patch, smooth = cad_patches(box, dual_graph(box))
+    assert count == 6 and len(np.unique(patch)) == 6 and not smooth.all()
+    sphere = trimesh.creation.icosphere(3)
+    mesh = from_arrays(sphere.vertices, sphere.faces)
+    assert cad_patches(mesh, dual_graph(mesh)) is None  # one smooth patch

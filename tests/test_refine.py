@@ -14,7 +14,12 @@ from multinmf.metrics import compare
 from multinmf.multires import build_proxy
 from multinmf.api import SegmentationSolver
 from multinmf.metrics import rand_index_error
-from multinmf.refine import COARSE_CELL, LEVEL_RATIO, MIN_CELL_EDGES, band_patches, boundary_band, level_cells
+from multinmf.labels import cad_patches, crease_patches, loose_patches, soft_crease_turn
+from multinmf.mesh import from_arrays
+from multinmf.metrics import crease_fraction
+from multinmf.params import Params
+from multinmf.refine import (COARSE_CELL, LEVEL_RATIO, MIN_CELL_EDGES, band_patches, boundary_band, level_cells,
+                             refine_boundaries)
 
 
 @pytest.fixture(scope="module")
@@ -95,3 +100,84 @@ def test_multilevel_cut_keeps_the_single_level_labels(name):
         multi = solver.segment(k, multilevel=True).labels
         assert rand_index_error(single, multi) <= 0.03
         assert rand_index_error(multi, shape.labels) <= rand_index_error(single, shape.labels) + 0.005
+
+
+def _fine_box():
+    import trimesh
+
+    box = trimesh.creation.box().subdivide().subdivide().subdivide().subdivide()  # 3072 faces, 6 flat sides
+    return from_arrays(box.vertices, box.faces)
+
+
+def _memberships(x, at, width):
+    """Two labels' memberships changing from label 0 to label 1 around ``x = at``, (2, m) float32."""
+    one = 1.0 / (1.0 + np.exp(-(x - at) / width))
+    return np.stack([1.0 - one, one]).astype(np.float32)
+
+
+@pytest.mark.parametrize("at", [0.2, -0.25])
+def test_a_cut_across_flat_sides_of_a_cad_part_moves_onto_a_crease(at):
+    mesh = _fine_box()
+    graph = dual_graph(mesh)
+    x = mesh.face_centroids[:, 0]
+    memberships = _memberships(x, at, 0.05)
+    labels = np.argmax(memberships, axis=0)
+    scale = 0.1  # the band (1.5 scale) reaches no crease from the cut
+    plain, _, _ = refine_boundaries(mesh, graph, labels, memberships, scale, Params())
+    assert crease_fraction(mesh.vertices, mesh.welded_faces, plain) < 0.05
+    cad = cad_patches(mesh, graph)
+    assert cad is not None and cad[0] == 6
+    moved, _, _ = refine_boundaries(mesh, graph, labels, memberships, scale, Params(), cad=cad)
+    assert crease_fraction(mesh.vertices, mesh.welded_faces, moved) > 0.99
+    # the four crossed sides go to the label holding most of them; the end faces keep theirs
+    majority = int(at < 0)
+    crossed = np.abs(mesh.face_normals[:, 0]) < 0.5
+    assert (moved[crossed] == majority).all()
+    assert (moved[x < -0.49] == 0).all() and (moved[x > 0.49] == 1).all()
+
+
+def _filleted_step(radius=0.1, n=40):
+    """A strip (1 wide along y) lying flat on z = 0 for x < 0, turning up through a quarter-circle
+    fillet of ``radius`` (concave side up) into a wall x = radius, z > radius; ``n`` rows per unit."""
+    flat = np.linspace(-1.0, 0.0, n + 1)
+    arc = np.linspace(0.0, np.pi / 2, max(int(n * radius * np.pi / 2), 4) + 1)[1:] if radius > 0 else np.zeros(0)
+    wall = np.linspace(radius, 1.0 + radius, n + 1)[1:]
+    profile = np.r_[np.c_[flat, np.zeros_like(flat)], np.c_[radius * np.sin(arc), radius * (1 - np.cos(arc))],
+                    np.c_[np.full_like(wall, radius), wall]]
+    ys = np.linspace(0.0, 1.0, n + 1)
+    V = np.stack([np.repeat(profile[:, 0], len(ys)), np.tile(ys, len(profile)), np.repeat(profile[:, 1], len(ys))],
+                 axis=1)
+    idx = np.arange(len(V)).reshape(len(profile), len(ys))
+    a, b, c, d = idx[:-1, :-1].ravel(), idx[1:, :-1].ravel(), idx[1:, 1:].ravel(), idx[:-1, 1:].ravel()
+    return from_arrays(V, np.concatenate([np.stack([a, b, c], 1), np.stack([a, c, d], 1)]))
+
+
+def test_soft_crease_turn_measures_a_fillet_and_ignores_flat_faces_and_sharp_creases():
+    fillet = _filleted_step(radius=0.1)
+    graph = dual_graph(fillet)
+    _, _, smooth = crease_patches(fillet, graph)
+    assert smooth.all()  # the fillet has no edge sharper than the crease angle
+    points = np.array([[0.1 * np.sin(np.pi / 4), 0.5, 0.1 * (1 - np.cos(np.pi / 4))], [-0.6, 0.5, 0.0]])
+    every = np.arange(len(graph.pairs))
+    turn = soft_crease_turn(fillet, graph, smooth, points, every, radius=0.3, eta=1.0)
+    assert abs(np.degrees(turn[0]) - 90) < 15 and np.degrees(turn[1]) < 1
+    sharp = _filleted_step(radius=0.0)  # the same step with a sharp corner: a crease, not a fillet
+    sharp_graph = dual_graph(sharp)
+    _, _, sharp_smooth = crease_patches(sharp, sharp_graph)
+    assert not sharp_smooth.all()
+    corner = soft_crease_turn(sharp, sharp_graph, sharp_smooth, points[:1], np.arange(len(sharp_graph.pairs)),
+                              radius=0.3, eta=1.0)
+    assert np.degrees(corner[0]) < 1
+
+
+def test_only_patches_crossed_away_from_a_fillet_are_loose():
+    mesh = _filleted_step(radius=0.1)
+    graph = dual_graph(mesh)
+    patches = crease_patches(mesh, graph)
+    c = mesh.face_centroids
+    every = np.arange(len(graph.pairs))
+    along_fillet = (c[:, 0] > 0.1 * np.sin(np.pi / 4)).astype(int)
+    assert not loose_patches(mesh, graph, along_fillet, patches, every, radius=0.3, eta=1.0).any()
+    across_flat = (c[:, 0] > -0.6).astype(int)
+    assert loose_patches(mesh, graph, across_flat, patches, every, radius=0.3, eta=1.0).all()
+    assert not loose_patches(mesh, graph, np.zeros(mesh.n_faces, int), patches, every, 0.3, 1.0).any()
