@@ -37,7 +37,8 @@ ANGULAR_TERMS = ("angle", "cosine")
 DELTA = 0.03
 ETA = 0.15
 #: Edges whose faces' normals differ by more than this many degrees are sharp creases (crease
-#: snapping in :mod:`multinmf.labels`, the crease figure of :mod:`multinmf.metrics`).
+#: snapping in :mod:`multinmf.labels`, the crease figure of :mod:`multinmf.metrics`); a fillet
+#: turning the surface by more within a proxy edge is a soft crease (:func:`multinmf.labels.loose_patches`).
 CREASE_ANGLE = 30.0
 
 

@@ -281,7 +281,7 @@ def number_by_area(labels: np.ndarray, areas: np.ndarray) -> np.ndarray:
     return rank[dense]
 
 
-#: :func:`snap_to_creases`: a mesh is made of crease-bounded patches when its largest patch holds
+#: :func:`cad_patches`: a mesh is made of crease-bounded patches when its largest patch holds
 #: at most this fraction of the area (CAD parts: 0.16-0.34 on the shared benchmark's mechanical
 #: models and 0.26 on the fandisk; scans and figures: 0.71 and more, a smooth surface being one
 #: patch).

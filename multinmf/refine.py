@@ -65,10 +65,11 @@ LEVEL_BAND_CELLS = 2.0
 #: creases, the coarse cut missed the cheap crease paths and landed elsewhere: 5 % of the 10.65M
 #: mesh's faces changed; with this split its labels and the 1.1M bunny's equal the single level's).
 CREASE_SPLIT = 0.75
-#: On a CAD part, cutting across a loose crease patch (:func:`multinmf.labels.loose_patches`) costs this many
-#: times the smoothness elsewhere: a cut then crosses a patch only where the memberships on both
-#: sides are far more certain than the projection's boundary zone (fandisk, k = 4..8: 30 left
-#: 4-6 % of the boundary length off the creases, 100 at most 5 %, 200 lost a region at k = 6 and 8).
+#: On a CAD part, cutting across a loose crease patch (:func:`multinmf.labels.loose_patches`) costs
+#: this many times the smoothness elsewhere, so that a cut crosses such a patch only where the
+#: memberships on both sides are far more certain than in the projection's boundary zone. Boundary
+#: length on creases on the fandisk at k = 6 / 8: 0.938 / 0.953 with 30, 0.958 / 0.951 with 100;
+#: 150 and 200 lost a region at k = 8 (200 also at k = 6).
 CAD_CUT_CONTRAST = 100.0
 
 
