@@ -387,8 +387,9 @@ def refine_boundaries(mesh: Mesh, graph: DualGraph, labels: np.ndarray, membersh
         inputs, so any engine (e.g. :class:`multinmf.cluster.ClusterMap` on Dask) gives the same
         labels as the default ``map``.
     cad : tuple, optional
-        :func:`multinmf.labels.cad_patches` of a CAD part: its loose patches (:func:`multinmf.labels.loose_patches`)
-        join the band and are cut across at :data:`CAD_CUT_CONTRAST` times the cost.
+        :func:`multinmf.labels.cad_patches` of a CAD part: with a graph cut (``smoothing > 0``), its
+        loose patches (:func:`multinmf.labels.loose_patches`) join the band and are cut across at
+        :data:`CAD_CUT_CONTRAST` times the cost.
 
     Returns
     -------
@@ -400,7 +401,7 @@ def refine_boundaries(mesh: Mesh, graph: DualGraph, labels: np.ndarray, membersh
     if not band.any():
         return labels, memberships, 0
     loose = None
-    if cad is not None:
+    if cad is not None and params.smoothing > 0:
         near = np.flatnonzero(band[graph.pairs].any(axis=1))
         loose = loose_patches(mesh, graph, labels, cad, near, scale, params.eta)
         band |= loose
