@@ -5,6 +5,12 @@ close to a label boundary are reconsidered (the band). An α-expansion graph cut
 trades the memberships against short boundaries along concave creases (the outer ring of the
 band is fixed).
 
+On a CAD part (:func:`multinmf.labels.cad_patches`), a projected boundary that runs across a
+crease patch without following a soft crease (a fillet) belongs on the patch's creases: such
+patches join the band whole, and cutting across them costs :data:`CAD_CUT_CONTRAST` times more,
+so the cut moves onto their creases, where it costs almost nothing
+(:func:`multinmf.labels.loose_patches`).
+
 On a mesh much denser than the proxy the band holds a third of the faces, so the cut runs
 coarse to fine (``multilevel``): first over groups of faces (grid cells, split at creases), then
 only within a few cells of the coarse boundaries, down to the faces (:func:`smooth_boundaries`).
@@ -31,6 +37,7 @@ from .affinity import prepare_affinity
 from .decimate import decimate
 from .graph import DualGraph, edge_bend
 from .graphcut import alpha_expansion_by_parts, coarsen_potts
+from .labels import loose_patches
 from .mesh import Mesh
 from .nmf import MEMBERSHIP_EPS, normalize_memberships, sparse_nmf
 from .progress import bar
@@ -58,6 +65,12 @@ LEVEL_BAND_CELLS = 2.0
 #: creases, the coarse cut missed the cheap crease paths and landed elsewhere: 5 % of the 10.65M
 #: mesh's faces changed; with this split its labels and the 1.1M bunny's equal the single level's).
 CREASE_SPLIT = 0.75
+#: On a CAD part, cutting across a loose crease patch (:func:`multinmf.labels.loose_patches`) costs
+#: this many times the smoothness elsewhere, so that a cut crosses such a patch only where the
+#: memberships on both sides are far more certain than in the projection's boundary zone. Boundary
+#: length on creases on the fandisk at k = 6 / 8: 0.938 / 0.953 with 30, 0.958 / 0.951 with 100;
+#: 150 and 200 lost a region at k = 8 (200 also at k = 6).
+CAD_CUT_CONTRAST = 100.0
 
 
 @dataclass(frozen=True, eq=False)
@@ -225,12 +238,14 @@ def boundary_weights(mesh: Mesh, graph: DualGraph, pairs: np.ndarray, edge_verti
 
 def smooth_boundaries(mesh: Mesh, graph: DualGraph, labels: np.ndarray, memberships: np.ndarray,
                       band: np.ndarray, scale: float, smoothing: float, eta: float,
-                      map_patches: Callable = map, cells: Sequence[float] = ()) -> np.ndarray:
+                      map_patches: Callable = map, cells: Sequence[float] = (),
+                      loose: np.ndarray | None = None) -> np.ndarray:
     """α-expansion over the band with the band's outer ring fixed, coarse to fine.
 
     Data cost of face f taking label l: ``-log(max(memberships[l, f], eps)) * area_f / scale^2``;
     smoothness: ``smoothing`` times the product of :func:`boundary_weights` for neighbours with
-    different labels.
+    different labels, and times :data:`CAD_CUT_CONTRAST` between two ``loose`` faces ((m,) bool,
+    :func:`multinmf.labels.loose_patches`).
     Both are per unit of surface at the proxy's scale, so the balance does not depend on the
     full mesh's density. The band's connected parts are independent cuts, solved through
     ``map_patches`` (see :func:`refine_boundaries`).
@@ -255,6 +270,8 @@ def smooth_boundaries(mesh: Mesh, graph: DualGraph, labels: np.ndarray, membersh
     pairs, edge_vertices = local[graph.pairs[touches]], graph.edge_vertices[touches]
     length, crease = boundary_weights(mesh, graph, graph.pairs[touches], edge_vertices, scale, eta)
     weights = smoothing * length * crease
+    if loose is not None:
+        weights = np.where(loose[graph.pairs[touches]].all(axis=1), CAD_CUT_CONTRAST * weights, weights)
     area = mesh.face_areas[nodes] / scale**2
     unary = -np.log(np.maximum(memberships[:, nodes].T.astype(np.float64), MEMBERSHIP_EPS)) * area[:, None]
     current = labels[nodes].copy()
@@ -347,7 +364,8 @@ def _patch_nmf(mesh, graph, labels, memberships, band, scale, params, map_patche
 
 
 def refine_boundaries(mesh: Mesh, graph: DualGraph, labels: np.ndarray, memberships: np.ndarray,
-                      scale: float, params, map_patches: Callable = map) -> tuple[np.ndarray, np.ndarray, int]:
+                      scale: float, params, map_patches: Callable = map,
+                      cad: tuple[int, np.ndarray, np.ndarray] | None = None) -> tuple[np.ndarray, np.ndarray, int]:
     """Refine projected labels and memberships near their boundaries.
 
     Parameters
@@ -368,6 +386,10 @@ def refine_boundaries(mesh: Mesh, graph: DualGraph, labels: np.ndarray, membersh
         NMF problems and the band's graph-cut parts; every problem is a pure function of its
         inputs, so any engine (e.g. :class:`multinmf.cluster.ClusterMap` on Dask) gives the same
         labels as the default ``map``.
+    cad : tuple, optional
+        :func:`multinmf.labels.cad_patches` of a CAD part: with a graph cut (``smoothing > 0``), its
+        loose patches (:func:`multinmf.labels.loose_patches`) join the band and are cut across at
+        :data:`CAD_CUT_CONTRAST` times the cost.
 
     Returns
     -------
@@ -378,6 +400,11 @@ def refine_boundaries(mesh: Mesh, graph: DualGraph, labels: np.ndarray, membersh
     band = boundary_band(mesh, graph, labels, params.band_width * scale)
     if not band.any():
         return labels, memberships, 0
+    loose = None
+    if cad is not None and params.smoothing > 0:
+        near = np.flatnonzero(band[graph.pairs].any(axis=1))
+        loose = loose_patches(mesh, graph, labels, cad, near, scale, params.eta)
+        band |= loose
     if params.patch_nmf:
         patch_map = _with_progress(map_patches, "patch NMF", params.progress)
         memberships = _patch_nmf(mesh, graph, labels, memberships, band, scale, params, patch_map)
@@ -385,7 +412,7 @@ def refine_boundaries(mesh: Mesh, graph: DualGraph, labels: np.ndarray, membersh
         cut_map = _with_progress(map_patches, "graph cut", params.progress)
         cells = level_cells(scale, _equilateral_edge(mesh)) if params.multilevel else []
         labels = smooth_boundaries(mesh, graph, labels, memberships, band, scale, params.smoothing, params.eta,
-                                   cut_map, cells)
+                                   cut_map, cells, loose)
     else:
         labels = labels.copy()
         labels[band] = np.argmax(memberships[:, band], axis=0)
