@@ -2,8 +2,8 @@
 
 For every model, the proxy is segmented for every k of 2..12 as the pipeline does
 (:func:`multinmf.multires.factorize_proxy`, default parameters); each segmentation's regions give
-features (:func:`multinmf.labels.boundary_strengths`: the weakest boundary, the length-weighted
-20 % quantile of the boundary strengths, and :func:`multinmf.labels.cut_concavity`, their mean), and
+features (:func:`multinmf.concavity.boundary_strengths`: the weakest boundary, the length-weighted
+20 % quantile of the boundary strengths, and :func:`multinmf.concavity.cut_concavity`, their mean), and
 its labels carried to the full mesh (nearest proxy face + region post-processing, no boundary
 refinement) are scored against every human segmentation (Rand index error). A rule maps a
 model's features to a k. Three families, each with one parameter:
@@ -42,8 +42,8 @@ import common  # noqa: E402
 from multinmf.api import SegmentationSolver  # noqa: E402
 from multinmf.factorize import AUTO_K_MAX, AUTO_K_POWER  # noqa: E402
 from multinmf.formats import load_mesh  # noqa: E402
-from multinmf.graph import dual_graph  # noqa: E402
-from multinmf.labels import boundary_strengths, cut_concavity, finalize_labels, split_disconnected  # noqa: E402
+from multinmf.concavity import boundary_strengths, cut_concavity  # noqa: E402
+from multinmf.labels import finalize_labels, split_disconnected  # noqa: E402
 from multinmf.metrics import rand_index_error  # noqa: E402
 from multinmf.multires import factorize_proxy  # noqa: E402
 from multinmf.progress import Timer  # noqa: E402

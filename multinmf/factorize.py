@@ -11,7 +11,8 @@ import numpy as np
 
 from .affinity import AffinityProblem, degrees
 from .errors import ParameterError
-from .labels import cut_concavity, split_disconnected, weakest_boundary
+from .concavity import cut_concavity, weakest_boundary
+from .labels import split_disconnected
 from .nmf import normalize_memberships, sparse_nmf
 from .params import Params
 from .progress import progress_bar
@@ -203,7 +204,7 @@ def choose_k(problems: Sequence[AffinityProblem], params: Params,
 
     A part is worth cutting off where its boundary follows a concave crease (the minima rule):
     raising k adds parts until some boundary has to run across smooth surface, and the weakest
-    boundary's strength (:func:`multinmf.labels.weakest_boundary`) drops. The power of k trades
+    boundary's strength (:func:`multinmf.concavity.weakest_boundary`) drops. The power of k trades
     that drop against the extra parts. Returns as :func:`factorize_for_k`.
     """
     memo = {} if memo is None else memo
@@ -259,7 +260,7 @@ def best_factorization(problems: Sequence[AffinityProblem], k: int, params: Para
 def segmentation_score(labels: np.ndarray, problem: AffinityProblem, k: int, eta: float,
                        angular: str = "angle") -> float:
     """Unsupervised quality of labels on ``problem.mesh``: how well the cuts follow concave creases
-    (:func:`multinmf.labels.cut_concavity`, the minima rule), times ``min(1, regions / k)`` so
+    (:func:`multinmf.concavity.cut_concavity`, the minima rule), times ``min(1, regions / k)`` so
     that a segmentation with fewer connected regions than the k parts asked for (a factor that
     took the whole shape) loses in proportion."""
     n_regions = int(split_disconnected(labels, problem.graph).max()) + 1 if len(labels) else 0

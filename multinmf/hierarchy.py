@@ -17,7 +17,8 @@ import numpy as np
 import scipy.sparse as sp
 
 from .graph import DualGraph
-from .labels import cut_bend_density, number_by_area
+from .concavity import cut_bend_density
+from .labels import number_by_area
 from .mesh import Mesh, dense_ids
 
 
@@ -39,7 +40,7 @@ class Level:
     split_strength : (p,) float64 array
         For each region of the next coarser level, the strength of the cuts that split it at
         this level (the mean bend density along them over the surface's, as in
-        :func:`multinmf.labels.cut_concavity`: higher = deeper concave creases); NaN where the
+        :func:`multinmf.concavity.cut_concavity`: higher = deeper concave creases); NaN where the
         region is not split (empty at the coarsest level).
     """
 
@@ -78,7 +79,7 @@ def nest(flat: Mapping[int, np.ndarray], mesh: Mesh, graph: DualGraph, eta: floa
         Labels of the flat segmentation at each k (connected regions, e.g. final labels).
     mesh, graph : Mesh, DualGraph
     eta, angular
-        The bend of the split strengths, as in :func:`multinmf.labels.cut_concavity`.
+        The bend of the split strengths, as in :func:`multinmf.concavity.cut_concavity`.
 
     Returns
     -------

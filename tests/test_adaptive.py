@@ -11,7 +11,7 @@ from multinmf.errors import MemoryBudgetError, ParameterError
 from multinmf.formats import as_mesh
 from multinmf.distances import full_distance_bytes
 from multinmf.graph import dual_graph
-from multinmf.labels import cut_concavity
+from multinmf.concavity import cut_concavity
 from multinmf.mesh import from_arrays
 from multinmf import segment
 from multinmf.factorize import best_factorization, segmentation_score

@@ -73,7 +73,7 @@ def test_weakest_boundary_and_strengths():
     """Regions of a table: the legs' boundaries with the top follow concave creases (strong);
     a cut through the middle of the top runs across flat surface (weak)."""
     from multinmf.graph import dual_graph
-    from multinmf.labels import boundary_strengths, weakest_boundary
+    from multinmf.concavity import boundary_strengths, weakest_boundary
 
     shape = datasets.make("table", 2000)
     mesh = as_mesh(shape.vertices, shape.faces)

@@ -13,7 +13,7 @@ from multinmf import segment
 from multinmf.decimate import decimate
 from multinmf.errors import ParameterError
 from multinmf.graph import dual_graph
-from multinmf.labels import cut_concavity
+from multinmf.concavity import cut_concavity
 from multinmf.mesh import from_arrays
 
 FAN_SIZE = 4000  # faces around one edge: all pairs would be 8 million dual edges
