@@ -6,7 +6,9 @@ Writes under ``experiments/results/gallery/`` (``--out``/gallery):
 * ``mesh_<name>_k6.png`` — every mesh of ``$MULTINMF_DATA/meshes`` at k = 6;
 * ``psb_<id>_<category>_k<k>.png`` — the first PSB model of each category at its most common
   human segment count;
-* ``strip_<name>.png`` — k = 4, 5, 6, 7, 8 one above the other, for three meshes;
+* ``strip_<name>.png`` — k = 4, 5, 6, 7, 8 one above the other, for three meshes, and
+  ``strip_<name>_nested.png`` the same with ``--hierarchical`` (the levels nest; a part keeps its
+  colour as it splits);
 * ``README.md`` — the index: k, regions, faces, seconds, and links to the pictures.
 
 Usage::
@@ -71,6 +73,9 @@ def mesh_pictures(out: Path, strips: set[str]) -> list[list]:
         if len(ks) > 1:
             strip = np.concatenate([picture(mesh, results[k], path.name) for k in ks])
             save_png(out / f"strip_{path.stem}.png", strip)
+            nested = solver.segment_nested(ks).segmentations
+            strip = np.concatenate([picture(mesh, result, f"{path.name}, nested") for result in nested])
+            save_png(out / f"strip_{path.stem}_nested.png", strip)
         log(f"{path.name}: {results[GALLERY_K].n_regions} regions at k={GALLERY_K}")
     return rows
 
@@ -100,7 +105,9 @@ def main() -> None:
     lines = header("Gallery: the default pipeline on the shared meshes and one PSB model per category",
                    [f"Meshes at k = {GALLERY_K}; PSB models at their most common human segment count; "
                     f"strips at k = {', '.join(map(str, STRIP_KS))}: "
-                    + ", ".join(f"[{name}](strip_{name}.png)" for name in sorted(strips)) + "."])
+                    + ", ".join(f"[{name}](strip_{name}.png)" for name in sorted(strips))
+                    + "; nested (`--hierarchical`): "
+                    + ", ".join(f"[{name}](strip_{name}_nested.png)" for name in sorted(strips)) + "."])
     lines += ["## Real meshes", "", markdown_table(columns, mesh_pictures(out, strips), digits=2)]
     lines += ["## PSB, one model per category", "", markdown_table(columns, psb_pictures(out, args.psb), digits=2)]
     write_markdown(out / "README.md", lines)
