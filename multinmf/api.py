@@ -28,6 +28,7 @@ import numpy as np
 from .affinity import AffinityProblem, prepare_affinities
 from .errors import ParameterError
 from .factorize import AUTO_K, Factorization, best_factorization, check_k, resolve_k
+from .forks import fork_map
 from .formats import as_mesh
 from .graph import dual_graph
 from .labels import argmax_labels, finalize_labels
@@ -147,7 +148,7 @@ class SegmentationSolver:
                                    split=params.split_regions, min_region_fraction=params.min_region_fraction)
 
         with timer.stage(params.method):
-            problem, factors, labels = best_factorization(self.problems, k, params, final_labels)
+            problem, factors, labels = best_factorization(self.problems, k, params, final_labels, fork_map)
         return make_segmentation(problem.mesh, labels, factors, k, {**problem.timings, **timer.seconds},
                                  params, info={"chosen_affinity": problem.kind})
 

@@ -3,16 +3,14 @@
 from __future__ import annotations
 
 import mmap
-import multiprocessing
-import os
-import sys
-import threading
-from typing import Callable
+from dataclasses import dataclass, field
+from typing import Callable, Sequence
 
 import numpy as np
 import scipy.sparse as sp
-from scipy.sparse.csgraph import dijkstra
+from scipy.sparse.csgraph import dijkstra, reverse_cuthill_mckee
 
+from .forks import fork_allowed, start_child, usable_cpus
 from .graph import DualGraph
 
 #: Fewest Dijkstra sources shared out among processes (fewer take a fraction of a second on one
@@ -33,15 +31,21 @@ def geodesic_distances(
 ) -> np.ndarray:
     """All-pairs shortest-path distances over the dual graph.
 
-    Rows are computed by Dijkstra in float64 blocks of about ``block_bytes`` in all and stored as
-    float32. scipy's Dijkstra holds the GIL, so the rows are shared out among forked processes
-    writing into the result in shared memory; a row is the same computation in any of them.
+    Rows are computed by Dijkstra in float64 blocks and stored as float32. scipy's Dijkstra holds
+    the GIL, so the rows are shared out among forked processes writing into the result in shared
+    memory; a row is the same computation in any of them, so the result does not depend on
+    ``workers``.
 
-    With ``exact=False`` Dijkstra runs only from the faces outside an independent set
-    (:func:`independent_faces`, about 38 % of the faces of a triangle mesh): each face ``t`` of
-    the set has the rows of all its neighbours ``n``, so its row is ``min_n w_tn + d(n, .)``.
-    Those rows are the same up to float32 rounding (about one entry in ten is one unit in the
-    last place away), for the multiresolution proxy; the full-resolution labels are kept to the bit.
+    Dijkstra runs only from the faces outside an independent set (:func:`independent_faces`,
+    about 38 % of the faces of a triangle mesh) and from the faces of the set whose rows cannot
+    be had from their neighbours': each face ``t`` of the set has neighbours ``n`` outside it, so
+    its row is ``min_n w_tn + d(n, .)``. With ``exact`` (the full-resolution method) that sum is
+    taken in float64 from the float64 Dijkstra rows of the neighbours, computed together in one
+    group (:func:`_exact_tasks`): the float32 rows are those of Dijkstra from ``t`` but for the
+    order of a float64 sum (no entry differs on PSB model 42 at 5000 faces nor on the synthetic
+    shapes; about one in 10^8 could). Without it, every face of the set takes its row from the
+    neighbours' float32 rows (about one entry in ten one unit in the last place away), for the
+    multiresolution proxy.
 
     Parameters
     ----------
@@ -49,11 +53,12 @@ def geodesic_distances(
     weights : (e,) float array
         Local distance of each pair.
     block_bytes : int
-        Size of the float64 blocks of rows of all processes together.
+        Size of the float64 blocks of rows of all processes together (with ``exact``, a group is
+        at most a quarter of it).
     workers : int, optional
         Processes computing rows (the calling one included); default :func:`distance_workers`.
     exact : bool
-        Dijkstra from every face (True), or from the faces outside an independent set.
+        Rows of the independent set from the neighbours' float64 rows (True) or float32 rows.
     progress : callable, optional
         Called with the number of rows finished after each block.
 
@@ -64,19 +69,25 @@ def geodesic_distances(
     """
     m = graph.n_faces
     csr = graph.adjacency(weights)
-    filled = np.zeros(m, dtype=bool) if exact else independent_faces(graph)
-    sources = np.flatnonzero(~filled)
+    independent = independent_faces(graph)
+    sources = np.flatnonzero(~independent)
     workers = max(1, min(distance_workers(len(sources)) if workers is None else workers, len(sources)))
+    if exact:
+        tasks, filled = _exact_tasks(csr, independent, max(1, min(m // 16, block_bytes // (32 * m)))), []
+    else:
+        rows = max(1, min(block_bytes // (8 * m * workers), -(-len(sources) // workers)))
+        tasks, filled = [_Task(sources[first:first + rows]) for first in range(0, len(sources), rows)], independent
+    workers = min(workers, len(tasks))
     if workers > 1:  # anonymous shared memory, written by the forked children too
         out = np.frombuffer(mmap.mmap(-1, 4 * m * m), dtype=np.float32).reshape(m, m)
     else:
         out = np.empty((m, m), dtype=np.float32)
-    bounds = np.linspace(0, len(sources), workers + 1).round().astype(int)
-    rows = max(1, block_bytes // (8 * m * workers))
-    shares = np.split(sources, bounds[1:-1])
-    children = [_start_child(csr, out, share, rows) for share in shares[1:]]
+    done = np.cumsum([len(task.sources) for task in tasks])
+    bounds = [0, *np.searchsorted(done, np.arange(1, workers) * done[-1] / workers) + 1, len(tasks)]
+    shares = [tasks[first:last] for first, last in zip(bounds, bounds[1:])]
+    children = [start_child(_child_rows, csr, out, share) for share in shares[1:]]
     try:
-        _dijkstra_rows(csr, out, shares[0], rows, progress)
+        _dijkstra_rows(csr, out, shares[0], progress)
     except BaseException:  # interrupted: the children hold nothing but their rows
         for child in filter(None, children):
             child.kill()
@@ -86,11 +97,59 @@ def geodesic_distances(
             child.join()
     for child, share in zip(children, shares[1:]):
         if child is None or child.exitcode != 0:  # no process could be had, or it died: the rows are done here
-            _dijkstra_rows(csr, out, share, rows, progress)
+            _dijkstra_rows(csr, out, share, progress)
         elif progress is not None:
-            progress(len(share))
+            progress(sum(task.n_rows for task in share))
     _rows_from_neighbours(csr, out, np.flatnonzero(filled), progress)
     return out
+
+
+@dataclass(frozen=True)
+class _Task:
+    """Dijkstra rows from ``sources``, then the rows of ``derived`` from theirs in float64
+    (every neighbour of a derived face is a source of the task)."""
+
+    sources: np.ndarray
+    derived: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+
+    @property
+    def n_rows(self) -> int:
+        return len(self.sources) + len(self.derived)
+
+
+def _exact_tasks(csr: sp.csr_matrix, independent: np.ndarray, group: int) -> list[_Task]:
+    """The tasks of ``exact`` distances: the faces outside the independent set in groups of
+    ``group``, each deriving the faces of the set whose neighbours are all in it; then the faces
+    of the set left over (neighbours in several groups) as Dijkstra sources.
+
+    The faces outside the set are ordered by the reverse Cuthill-McKee rank of their first
+    neighbour in the set (then their own), so the neighbours of a face of the set mostly fall
+    together: 80 % of the set's rows are derived at 5000 faces with groups of 256.
+    """
+    m = len(independent)
+    rank = np.empty(m, dtype=np.int64)
+    rank[reverse_cuthill_mckee(csr, symmetric_mode=True)] = np.arange(m)
+    degree = np.diff(csr.indptr)
+    face = np.repeat(np.arange(m), degree)
+    owner = rank.copy()
+    towards_set = independent[csr.indices] & ~independent[face]
+    np.minimum.at(owner, face[towards_set], rank[csr.indices[towards_set]])
+    sources = np.flatnonzero(~independent)
+    sources = sources[np.lexsort((rank[sources], owner[sources]))]
+    group_of = np.full(m, -1, dtype=np.int64)
+    group_of[sources] = np.arange(len(sources)) // group
+    lowest, highest = np.full(m, -1), np.full(m, -2)
+    linked = degree > 0
+    lowest[linked] = np.minimum.reduceat(group_of[csr.indices], csr.indptr[:-1][linked])
+    highest[linked] = np.maximum.reduceat(group_of[csr.indices], csr.indptr[:-1][linked])
+    derivable = independent & (lowest == highest)
+    derived = np.flatnonzero(derivable)
+    derived = derived[np.argsort(lowest[derived], kind="stable")]
+    by_group = np.split(derived, np.searchsorted(lowest[derived], np.arange(1, -(-len(sources) // group))))
+    tasks = [_Task(sources[first:first + group], faces)
+             for first, faces in zip(range(0, len(sources), group), by_group)]
+    left = np.flatnonzero(independent & ~derivable)
+    return tasks + [_Task(left[first:first + group]) for first in range(0, len(left), group)]
 
 
 def independent_faces(graph: DualGraph) -> np.ndarray:
@@ -135,44 +194,45 @@ def _rows_from_neighbours(csr: sp.csr_matrix, out: np.ndarray, faces: np.ndarray
 
 def distance_workers(n_faces: int) -> int:
     """Processes for the distances from ``n_faces`` sources: one per usable CPU with at least
-    ``_MIN_ROWS_PER_PROCESS`` rows each; one on small graphs, outside Linux (fork is unsafe with
-    macOS system libraries, absent on Windows), off the main thread (other threads may hold locks
-    that a forked child would never see released) and in daemon processes (Dask workers)."""
-    if n_faces < PARALLEL_MIN_FACES or not sys.platform.startswith("linux"):
+    ``_MIN_ROWS_PER_PROCESS`` rows each; one on small graphs and where forking is not allowed
+    (:func:`multinmf.forks.fork_allowed`)."""
+    if n_faces < PARALLEL_MIN_FACES or not fork_allowed():
         return 1
-    if threading.current_thread() is not threading.main_thread() or multiprocessing.current_process().daemon:
-        return 1
-    return max(1, min(len(os.sched_getaffinity(0)), n_faces // _MIN_ROWS_PER_PROCESS))
+    return max(1, min(usable_cpus(), n_faces // _MIN_ROWS_PER_PROCESS))
 
 
-def _dijkstra_rows(csr: sp.csr_matrix, out: np.ndarray, sources: np.ndarray, rows: int,
+def _dijkstra_rows(csr: sp.csr_matrix, out: np.ndarray, tasks: Sequence[_Task],
                    progress: Callable[[int], None] | None = None) -> None:
-    """Fill the rows ``sources`` of ``out`` with Dijkstra distances, ``rows`` at a time."""
-    for first in range(0, len(sources), rows):
-        block = sources[first:first + rows]
+    """Fill the rows of ``tasks`` in ``out``: Dijkstra from their sources, then their derived rows."""
+    for task in tasks:
         # symmetric adjacency: directed=True, or scipy would build the transpose for every block
-        out[block] = dijkstra(csr, directed=True, indices=block)
+        rows = dijkstra(csr, directed=True, indices=task.sources)
+        out[task.sources] = rows
+        if len(task.derived):
+            out[task.derived] = _derived_rows(csr, task.derived, task.sources, rows)
         if progress is not None:
-            progress(len(block))
+            progress(task.n_rows)
 
 
-def _start_child(csr: sp.csr_matrix, out: np.ndarray, sources: np.ndarray,
-                 rows: int) -> multiprocessing.process.BaseProcess | None:
-    """A forked process computing the rows ``sources`` of ``out``, or None when fork fails (short of
-    memory or of processes)."""
-    child = multiprocessing.get_context("fork").Process(target=_child_rows, args=(csr, out, sources, rows))
-    child.daemon = True
-    try:
-        child.start()
-    except OSError:
-        return None
-    return child
+def _derived_rows(csr: sp.csr_matrix, faces: np.ndarray, sources: np.ndarray, rows: np.ndarray) -> np.ndarray:
+    """``min_n w_tn + rows[n]`` in float64 for each face ``t`` of ``faces``, whose neighbours ``n``
+    are all among ``sources`` (``rows`` their Dijkstra rows), 0 on the diagonal."""
+    local = np.full(csr.shape[0], -1, dtype=np.int64)
+    local[sources] = np.arange(len(sources))
+    degree = np.diff(csr.indptr)[faces]
+    nearest = np.full((len(faces), csr.shape[1]), np.inf)
+    for k in range(int(degree.max())):
+        has = np.flatnonzero(degree > k)
+        slot = csr.indptr[faces[has]] + k
+        nearest[has] = np.minimum(nearest[has], rows[local[csr.indices[slot]]] + csr.data[slot, None])
+    nearest[np.arange(len(faces)), faces] = 0.0
+    return nearest
 
 
-def _child_rows(csr: sp.csr_matrix, out: np.ndarray, sources: np.ndarray, rows: int) -> None:
+def _child_rows(csr: sp.csr_matrix, out: np.ndarray, tasks: Sequence[_Task]) -> None:
     """:func:`_dijkstra_rows` in a forked child."""
     try:
-        _dijkstra_rows(csr, out, sources, rows)
+        _dijkstra_rows(csr, out, tasks)
     except KeyboardInterrupt:  # Ctrl-C reaches the whole process group: the parent reports it
         raise SystemExit(1) from None
 

@@ -3,6 +3,7 @@ the choice between candidate affinities, and the number of segments k."""
 
 from __future__ import annotations
 
+import dataclasses
 import numbers
 from dataclasses import dataclass
 from typing import Any, Callable, Sequence
@@ -24,7 +25,10 @@ AUTO_K_MAX = 12
 #: decrease of 0.3 % (about 60 % of the solver's 1e-3 iterations; 1e-2 moved some models' labels)
 #: and NNDSVD takes its SVD from a randomized range finder (the same singular vectors to four
 #: digits from 6 block products instead of ARPACK's ~43 single-vector ones). Full resolution keeps
-#: the solver's settings.
+#: the solver's settings, and its iterations read only the blocks on and above the diagonal of the
+#: affinity (``blocked``, :func:`multinmf.nmf.symmetric_matmul`: 0.63x the CPU time of a product at
+#: 5000 faces, the same labels on PSB 42 and the synthetic shapes); the proxy's products, and so its
+#: labels, are unchanged.
 PROXY_TOL = 3e-3
 PROXY_SVD = "randomized"
 
@@ -176,6 +180,8 @@ def _factorize_block(affinity: np.ndarray, row_scale: np.ndarray, k: int, params
                if getattr(params, name) is not None}
     if params.resolution == "multires":  # the proxy's NMF (the refinement's patches call sparse_nmf)
         options = {"tol": PROXY_TOL, "svd": PROXY_SVD, **options}
+    else:
+        options = {"blocked": True, **options}
     runs = restarts(params)
     total = None if params.max_iter is None else params.max_iter * len(runs)
     with progress_bar(total, f"NMF k={k}", params.progress, unit="it") as bar:
@@ -187,12 +193,14 @@ def _factorize_block(affinity: np.ndarray, row_scale: np.ndarray, k: int, params
 
 def best_factorization(problems: Sequence[AffinityProblem], k: int, params: Params,
                        labels_of: Callable[[AffinityProblem, Factorization], np.ndarray],
+                       map_candidates: Callable = map,
                        ) -> tuple[AffinityProblem, Factorization, np.ndarray]:
     """Factorise every candidate affinity of a mesh and keep the best.
 
     With several candidates (``affinity="adaptive"``), the best has the highest
-    :func:`segmentation_score`: neither Gaussian width suits every shape, and a width that does
-    not suit a shape shows as cuts across smooth surface or as parts that never appear.
+    :func:`segmentation_score` (the first of equal scores): neither Gaussian width suits every
+    shape, and a width that does not suit a shape shows as cuts across smooth surface or as parts
+    that never appear.
 
     Parameters
     ----------
@@ -200,22 +208,30 @@ def best_factorization(problems: Sequence[AffinityProblem], k: int, params: Para
         Candidates on the same mesh (from :func:`multinmf.affinity.prepare_affinities`).
     k : int
     params : Params
+        A progress bar is shown for the first candidate only.
     labels_of : callable
         ``labels_of(problem, factors) -> (m,) int array``: the labels that are scored.
+    map_candidates : callable, default ``map``
+        ``map``-like engine for the candidates, e.g. :func:`multinmf.forks.fork_map` to factorise
+        them at once.
 
     Returns
     -------
     (problem, factors, labels) of the chosen candidate
     """
-    best = None
-    for problem in problems:
-        factors = factorize(problem, k, params)
+    quiet = dataclasses.replace(params, progress=False)
+
+    def candidate(index: int) -> tuple[float, Factorization, np.ndarray]:
+        problem = problems[index]
+        factors = factorize(problem, k, params if index == 0 else quiet)
         labels = labels_of(problem, factors)
         score = (segmentation_score(labels, problem, k, params.eta, params.angular)
                  if len(problems) > 1 else 0.0)
-        if best is None or score > best[0]:
-            best = (score, problem, factors, labels)
-    return best[1], best[2], best[3]
+        return score, factors, labels
+
+    results = list(map_candidates(candidate, range(len(problems))))
+    best = max(range(len(problems)), key=lambda index: results[index][0])
+    return problems[best], results[best][1], results[best][2]
 
 
 def segmentation_score(labels: np.ndarray, problem: AffinityProblem, k: int, eta: float,

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from threadpoolctl import threadpool_limits
 
 from multinmf import datasets
 from multinmf.affinity import ADAPTIVE, prepare_affinities, prepare_affinity
@@ -15,6 +16,7 @@ from multinmf.labels import cut_concavity
 from multinmf.mesh import from_arrays
 from multinmf import segment
 from multinmf.factorize import best_factorization, segmentation_score
+from multinmf.forks import fork_map
 from multinmf.params import Params
 
 from conftest import grid
@@ -87,6 +89,23 @@ def test_best_factorization_keeps_the_candidate_cutting_the_valley(winner):
     assert chosen.kind == winner
     assert np.array_equal(labels, valley)
     assert factors.memberships.shape == (2, mesh.n_faces)
+
+
+@pytest.mark.parametrize("k", [3, 6])
+def test_candidates_factorised_at_once_give_the_labels_of_their_turns(k):
+    shape = datasets.make("starfish", 800)
+    problems = prepare_affinities(as_mesh(shape.vertices, shape.faces), affinity="adaptive")
+    params = Params(resolution="full")
+
+    def labels_of(problem, factors):
+        return factors.memberships.argmax(axis=0)
+
+    with threadpool_limits(limits=1, user_api="blas"):  # fork_map's own setting: the same products
+        in_turn = best_factorization(problems, k, params, labels_of)
+    at_once = best_factorization(problems, k, params, labels_of, fork_map)
+    assert at_once[0] is in_turn[0]
+    assert np.array_equal(at_once[2], in_turn[2])
+    assert np.array_equal(at_once[1].memberships, in_turn[1].memberships)
 
 
 def test_adaptive_shares_the_distances_and_matches_each_kind():

@@ -29,12 +29,17 @@ def starfish_problem():
     return shape, prepare_affinity(as_mesh(shape.vertices, shape.faces), affinity="gaussian")
 
 
-def test_full_resolution_is_the_solvers_default_run():
+def test_full_resolution_is_the_solvers_default_run_with_blocked_products():
     shape, problem = starfish_problem()
     factors = factorize(problem, shape.n_parts, Params(resolution="full"))
-    reference = sparse_nmf(problem.affinity, shape.n_parts, row_scale=problem.row_scale, symmetric=True)
+    reference = sparse_nmf(problem.affinity, shape.n_parts, row_scale=problem.row_scale, symmetric=True,
+                           blocked=True)
     assert np.array_equal(factors.memberships, reference.memberships)
     assert np.array_equal(factors.objective, reference.objective)
+    whole = sparse_nmf(problem.affinity, shape.n_parts, row_scale=problem.row_scale, symmetric=True)
+    assert whole.n_iter == factors.n_iter
+    assert np.array_equal(whole.memberships.argmax(axis=0), factors.memberships.argmax(axis=0))
+    np.testing.assert_allclose(whole.objective, factors.objective, rtol=1e-5)
 
 
 def test_proxy_stops_at_the_proxy_tolerance():

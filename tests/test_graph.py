@@ -133,7 +133,7 @@ def test_rows_shared_among_processes_equal_one_process_and_floyd_warshall(worker
 
 
 @pytest.mark.parametrize("failure", [("_child_rows", lambda *args: os._exit(3)),  # the process dies
-                                     ("_start_child", lambda *args: None)])  # no process to be had
+                                     ("start_child", lambda *args: None)])  # no process to be had
 def test_rows_of_a_process_that_failed_are_computed_by_the_caller(monkeypatch, failure):
     graph, w = _grid_and_tetrahedron()
     monkeypatch.setattr(distances_module, *failure)
@@ -257,3 +257,28 @@ def test_affinity_and_degrees_do_not_depend_on_the_block_of_rows(kind, monkeypat
 def test_unknown_affinity_is_refused():
     with pytest.raises(ValueError, match="affinity must be one of"):
         affinity_inplace(np.zeros((2, 2), np.float32), "cosine")
+
+
+@pytest.mark.parametrize("workers,block", [(1, 64 << 20), (2, 64 << 20), (2, 8 * 1500 * 40)])
+def test_exact_rows_derived_from_neighbours_are_dijkstras_to_the_bit(monkeypatch, workers, block):
+    from multinmf import datasets
+
+    shape = datasets.make("starfish", 1500)
+    mesh = from_arrays(shape.vertices, shape.faces)
+    graph = dual_graph(mesh)
+    w = local_distances(mesh, graph)
+    reference = dijkstra(graph.adjacency(w), directed=True).astype(np.float32)
+    sources = []
+
+    def counted(csr, directed, indices):
+        sources.append(len(indices))
+        return dijkstra(csr, directed=directed, indices=indices)
+
+    if workers == 1:  # the count is seen in this process only
+        monkeypatch.setattr(distances_module, "dijkstra", counted)
+    rows = []
+    got = geodesic_distances(graph, w, workers=workers, block_bytes=block, progress=rows.append)
+    assert np.array_equal(got, reference) and sum(rows) == graph.n_faces
+    if workers == 1:
+        derived = graph.n_faces - sum(sources)
+        assert 0.2 * graph.n_faces < derived <= independent_faces(graph).sum()

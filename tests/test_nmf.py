@@ -32,6 +32,7 @@ from multinmf.nmf import (
     normalize_memberships,
     objective,
     sparse_nmf,
+    symmetric_matmul,
 )
 from multinmf.affinity import prepare_affinity
 
@@ -207,6 +208,31 @@ def test_objective_never_increases_long_run_float32(solver):
         r = sparse_nmf(A, 3, row_scale=rs, symmetric=sym, solver=solver, init="random", seed=seed,
                        max_iter=200, tol=0.0)
         assert_monotone(r.objective, 1e-6)
+
+
+@pytest.mark.parametrize("m,block", [(1, 1), (7, 3), (40, 8), (40, 40), (41, 64)])
+def test_symmetric_matmul_reads_one_triangle(m, block):
+    A = random_matrix(m, m, m, symmetric=True)
+    X = np.random.default_rng(m).random((m, 3))
+    block_of = np.arange(m) // block
+    upper = A.copy()
+    upper[block_of[:, None] > block_of[None, :]] = np.nan  # the blocks under the diagonal are never read
+    got = symmetric_matmul(upper, X, block)
+    assert got.dtype == np.float64 and got.shape == (m, 3)
+    np.testing.assert_allclose(got, A @ X, rtol=1e-12)
+
+
+def test_blocked_products_give_the_same_factorisation_up_to_rounding():
+    shape, problem = mesh_problem("starfish")
+    A, rs, k = problem.affinity, problem.row_scale, shape.n_parts
+    assert len(A) > 256  # more than one block
+    whole = sparse_nmf(A, k, row_scale=rs, symmetric=True)
+    blocked = sparse_nmf(A, k, row_scale=rs, symmetric=True, blocked=True)
+    assert blocked.n_iter == whole.n_iter
+    assert np.array_equal(blocked.memberships.argmax(axis=0), whole.memberships.argmax(axis=0))
+    np.testing.assert_allclose(blocked.objective, whole.objective, rtol=1e-5)
+    with pytest.raises(ValueError, match="symmetric"):
+        sparse_nmf(A, k, row_scale=rs, blocked=True)
 
 
 @pytest.mark.parametrize("dtype,rtol", [(np.float64, 1e-10), (np.float32, 2e-5)])

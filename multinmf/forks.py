@@ -1,0 +1,97 @@
+"""Independent work shared out among forked processes (Linux), each on one core: the rows of the
+all-pairs distances (:mod:`multinmf.distances`) and the factorisations of the candidate affinities
+(:func:`multinmf.factorize.best_factorization`)."""
+
+from __future__ import annotations
+
+import multiprocessing
+import os
+import sys
+import threading
+from typing import Any, Callable, Sequence
+
+from threadpoolctl import threadpool_limits
+
+
+def fork_allowed() -> bool:
+    """Whether work may go to forked processes: on Linux only (fork is unsafe with macOS system
+    libraries, absent on Windows), on the main thread (other threads may hold locks that a forked
+    child would never see released) and outside daemon processes (Dask workers)."""
+    return (sys.platform.startswith("linux") and threading.current_thread() is threading.main_thread()
+            and not multiprocessing.current_process().daemon)
+
+
+def usable_cpus() -> int:
+    """The processors this process may run on."""
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+
+
+def start_child(target: Callable[..., None], *args: Any) -> multiprocessing.process.BaseProcess | None:
+    """A started forked daemon process running ``target(*args)``, or None when fork fails (short of
+    memory or of processes)."""
+    child = multiprocessing.get_context("fork").Process(target=target, args=args)
+    child.daemon = True
+    try:
+        child.start()
+    except OSError:
+        return None
+    return child
+
+
+def fork_map(function: Callable[[Any], Any], items: Sequence[Any]) -> list[Any]:
+    """``[function(item) for item in items]``, the items computed at once, one per usable CPU.
+
+    The first item is computed in this process and each other in a forked child, which sends its
+    result back pickled; every process runs BLAS on one thread. An item whose child could not be
+    started, or died, is computed here afterwards (so an exception ``function`` raises is raised
+    here). Where forking is not allowed (:func:`fork_allowed`) or one CPU is usable, the items are
+    computed in turn as usual.
+    """
+    items = list(items)
+    if len(items) < 2 or not fork_allowed() or usable_cpus() < 2:
+        return [function(item) for item in items]
+    children, receivers = [], []
+    for item in items[1:]:
+        receiver, sender = multiprocessing.get_context("fork").Pipe(duplex=False)
+        children.append(start_child(_child_result, function, item, sender))
+        sender.close()  # the child's copy is the only one: its end (or death) ends the pipe
+        receivers.append(receiver)
+    results: list[Any] = []
+    try:
+        with threadpool_limits(limits=1, user_api="blas"):
+            results.append(function(items[0]))
+        for child, item, receiver in zip(children, items[1:], receivers):
+            results.append(_received(child, receiver, function, item))
+    except BaseException:  # interrupted: the children hold nothing but their results
+        for child in filter(None, children):
+            child.kill()
+        raise
+    finally:
+        for child in filter(None, children):
+            child.join()
+    return results
+
+
+def _received(child: multiprocessing.process.BaseProcess | None, receiver: Any,
+              function: Callable[[Any], Any], item: Any) -> Any:
+    """The result ``child`` sends for ``item``, or ``function(item)`` computed here if it sends none."""
+    with receiver:
+        if child is not None:
+            try:
+                return receiver.recv()
+            except EOFError:  # the child died or failed
+                pass
+    return function(item)
+
+
+def _child_result(function: Callable[[Any], Any], item: Any, sender: Any) -> None:
+    """``function(item)`` on one BLAS thread in a forked child, sent through ``sender``; nothing is
+    sent if it raises (the parent computes the item again and raises the error itself)."""
+    try:
+        with threadpool_limits(limits=1, user_api="blas"):
+            result = function(item)
+        sender.send(result)
+    except (Exception, KeyboardInterrupt):  # Ctrl-C reaches the whole process group: the parent reports it
+        raise SystemExit(1) from None
+    finally:
+        sender.close()

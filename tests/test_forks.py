@@ -1,0 +1,61 @@
+"""fork_map: independent items computed at once in forked processes, with the fallbacks."""
+
+import os
+import threading
+
+import numpy as np
+import pytest
+from threadpoolctl import threadpool_info
+
+from multinmf import forks
+from multinmf.forks import fork_map, usable_cpus
+
+PARENT = os.getpid()
+needs_two_cpus = pytest.mark.skipif(usable_cpus() < 2 or not forks.fork_allowed(), reason="one CPU or no fork")
+
+
+def where_and_what(item):
+    """The process, its BLAS threads and a result of ``item``."""
+    blas = [pool["num_threads"] for pool in threadpool_info() if pool["user_api"] == "blas"]
+    return os.getpid(), blas, np.arange(item) * 2.0
+
+
+@needs_two_cpus
+def test_items_after_the_first_run_in_children_on_one_blas_thread():
+    results = fork_map(where_and_what, [3, 4])
+    (first, first_blas, a), (second, second_blas, b) = results
+    assert first == PARENT and second != PARENT
+    assert set(first_blas + second_blas) <= {1}
+    assert np.array_equal(a, np.arange(3) * 2.0) and np.array_equal(b, np.arange(4) * 2.0)
+
+
+def die_in_a_child(item):
+    if os.getpid() != PARENT:
+        os._exit(3)
+    return os.getpid(), item
+
+
+@needs_two_cpus
+def test_an_item_whose_child_died_or_never_started_is_computed_here(monkeypatch):
+    assert fork_map(die_in_a_child, [1, 2]) == [(PARENT, 1), (PARENT, 2)]
+    monkeypatch.setattr(forks, "start_child", lambda *args: None)
+    assert fork_map(where_and_what, [1, 2])[1][0] == PARENT
+
+
+def fail_on_two(item):
+    if item == 2:
+        raise ValueError("two")
+    return item
+
+
+def test_an_error_of_an_item_is_raised_here():
+    with pytest.raises(ValueError, match="two"):
+        fork_map(fail_on_two, [1, 2])
+
+
+def test_off_the_main_thread_the_items_run_in_turn_here():
+    seen = []
+    thread = threading.Thread(target=lambda: seen.extend(fork_map(where_and_what, [1, 2])))
+    thread.start()
+    thread.join()
+    assert [pid for pid, _, _ in seen] == [PARENT, PARENT]
