@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .errors import MemoryBudgetError
-from .distances import CACHE_BLOCK_BYTES, full_distance_bytes, geodesic_distances
+from .distances import CACHE_BLOCK_BYTES, anonymous_matrix, full_distance_bytes, geodesic_distances
 from .graph import DELTA, ETA, DualGraph, dual_graph, local_distances
 from .mesh import Mesh
 from .progress import Timer, progress_bar
@@ -50,11 +50,12 @@ def mean_finite_distance(G: np.ndarray) -> float:
     total, count = 0.0, 0
     for rows in row_blocks(len(G), G.shape[1]):
         block = G[rows]
-        finite = np.isfinite(block)
-        n_finite = int(np.count_nonzero(finite))
+        # counted a cache block at a time: no mask of the whole block to allocate (and fault in)
+        n_finite = sum(int(np.count_nonzero(np.isfinite(part)))
+                       for part in map(block.__getitem__, row_blocks(len(block), G.shape[1], CACHE_BLOCK_BYTES)))
         # one component: the whole block, summed in the order (and so to the bits) of its copy
         # block[finite], without making that copy
-        total += float((block if n_finite == finite.size else block[finite]).sum(dtype=np.float64))
+        total += float((block if n_finite == block.size else block[np.isfinite(block)]).sum(dtype=np.float64))
         count += n_finite
     count -= len(G)  # the zero diagonal
     return total / count if count > 0 else 1.0
@@ -132,6 +133,13 @@ def affinity_inplace(G: np.ndarray, kind: str = "reciprocal", sigma: float | Non
         nearest = block.max(axis=1)
         block[local - rows.start, local] = np.where(nearest > 0, nearest, 1.0)
     return G
+
+
+def _copy(G: np.ndarray) -> np.ndarray:
+    """A copy of the (m, m) distances in :func:`multinmf.distances.anonymous_matrix` memory."""
+    copy = anonymous_matrix(len(G))
+    np.copyto(copy, G)
+    return copy
 
 
 def weight_by_area(A: np.ndarray, areas: np.ndarray) -> np.ndarray:
@@ -262,7 +270,7 @@ def prepare_affinities(
     problems = []
     for n, kind in enumerate(kinds, 1):
         with timer.stage("affinity"):
-            A = affinity_inplace(G if n == len(kinds) else G.copy(), kind, sigma)
+            A = affinity_inplace(G if n == len(kinds) else _copy(G), kind, sigma)
             if area_weighted:
                 weight_by_area(A, mesh.face_areas)
             row_scale = 1.0 / degrees(A)

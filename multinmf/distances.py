@@ -78,10 +78,7 @@ def geodesic_distances(
         rows = max(1, min(block_bytes // (8 * m * workers), -(-len(sources) // workers)))
         tasks, filled = [_Task(sources[first:first + rows]) for first in range(0, len(sources), rows)], independent
     workers = min(workers, len(tasks))
-    if workers > 1:  # anonymous shared memory, written by the forked children too
-        out = np.frombuffer(mmap.mmap(-1, 4 * m * m), dtype=np.float32).reshape(m, m)
-    else:
-        out = np.empty((m, m), dtype=np.float32)
+    out = anonymous_matrix(m)
     done = np.cumsum([len(task.sources) for task in tasks])
     bounds = [0, *np.searchsorted(done, np.arange(1, workers) * done[-1] / workers) + 1, len(tasks)]
     shares = [tasks[first:last] for first, last in zip(bounds, bounds[1:])]
@@ -152,6 +149,14 @@ def _exact_tasks(csr: sp.csr_matrix, independent: np.ndarray, group: int) -> lis
     return tasks + [_Task(left[first:first + group]) for first in range(0, len(left), group)]
 
 
+def anonymous_matrix(m: int) -> np.ndarray:
+    """An uninitialised (m, m) float32 array in anonymous shared memory: forked children write
+    into it too, and its small pages never wait for the kernel to compact memory into the huge
+    pages numpy asks for its large arrays (100 MB: 0.7 to 1.3 s in some runs on a busy machine,
+    0.1 s in small pages; the blocked NMF products are as fast on either)."""
+    return np.frombuffer(mmap.mmap(-1, 4 * m * m), dtype=np.float32).reshape(m, m)
+
+
 def independent_faces(graph: DualGraph) -> np.ndarray:
     """(m,) bool: a maximal independent set of the dual graph (no two chosen faces share an edge),
     by Luby's rounds with fixed random priorities: an open face whose priority beats all its open
@@ -208,25 +213,29 @@ def _dijkstra_rows(csr: sp.csr_matrix, out: np.ndarray, tasks: Sequence[_Task],
         # symmetric adjacency: directed=True, or scipy would build the transpose for every block
         rows = dijkstra(csr, directed=True, indices=task.sources)
         out[task.sources] = rows
-        if len(task.derived):
-            out[task.derived] = _derived_rows(csr, task.derived, task.sources, rows)
+        _derived_rows(csr, out, task.derived, task.sources, rows)
         if progress is not None:
             progress(task.n_rows)
 
 
-def _derived_rows(csr: sp.csr_matrix, faces: np.ndarray, sources: np.ndarray, rows: np.ndarray) -> np.ndarray:
-    """``min_n w_tn + rows[n]`` in float64 for each face ``t`` of ``faces``, whose neighbours ``n``
-    are all among ``sources`` (``rows`` their Dijkstra rows), 0 on the diagonal."""
+def _derived_rows(csr: sp.csr_matrix, out: np.ndarray, faces: np.ndarray, sources: np.ndarray,
+                  rows: np.ndarray) -> None:
+    """Rows ``faces`` of ``out``: ``min_n w_tn + rows[n]`` in float64 for each face ``t``, whose
+    neighbours ``n`` are all among ``sources`` (``rows`` their Dijkstra rows), 0 on the diagonal;
+    in blocks of :data:`CACHE_BLOCK_BYTES` (a fresh array of the whole would cost page faults)."""
     local = np.full(csr.shape[0], -1, dtype=np.int64)
     local[sources] = np.arange(len(sources))
-    degree = np.diff(csr.indptr)[faces]
-    nearest = np.full((len(faces), csr.shape[1]), np.inf)
-    for k in range(int(degree.max())):
-        has = np.flatnonzero(degree > k)
-        slot = csr.indptr[faces[has]] + k
-        nearest[has] = np.minimum(nearest[has], rows[local[csr.indices[slot]]] + csr.data[slot, None])
-    nearest[np.arange(len(faces)), faces] = 0.0
-    return nearest
+    step = max(1, CACHE_BLOCK_BYTES // (8 * out.shape[1]))
+    for first in range(0, len(faces), step):
+        block = faces[first:first + step]
+        degree = np.diff(csr.indptr)[block]
+        nearest = np.full((len(block), out.shape[1]), np.inf)
+        for k in range(int(degree.max())):
+            has = np.flatnonzero(degree > k)
+            slot = csr.indptr[block[has]] + k
+            nearest[has] = np.minimum(nearest[has], rows[local[csr.indices[slot]]] + csr.data[slot, None])
+        nearest[np.arange(len(block)), block] = 0.0
+        out[block] = nearest
 
 
 def _child_rows(csr: sp.csr_matrix, out: np.ndarray, tasks: Sequence[_Task]) -> None:
