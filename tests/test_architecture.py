@@ -10,7 +10,7 @@ import pytest
 PACKAGE = Path(__file__).resolve().parents[1] / "multinmf"
 #: The README's "the method" table, top to bottom: a module may import only modules before it.
 LAYERS = ["errors", "validation", "progress", "fileio", "colors", "mesh", "formats", "decimate", "graph",
-          "distances", "affinity", "nmf", "spectral", "graphcut", "metrics", "labels", "datasets", "params", "factorize",
+          "forks", "distances", "affinity", "nmf", "spectral", "graphcut", "metrics", "labels", "datasets", "params", "factorize",
           "result", "refine", "multires", "tiles", "outofcore", "api", "estimator", "render", "viewer", "outputs", "cluster", "batch", "evaluate", "cli"]
 #: One algorithm, kept whole.
 LONG_MODULES = {"nmf.py"}
