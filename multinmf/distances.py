@@ -16,6 +16,10 @@ from .graph import DualGraph
 #: Fewest Dijkstra sources shared out among processes (fewer take a fraction of a second on one
 #: core; the refinement's patches stay in one process), and fewest worth a process (fork: ~10 ms).
 PARALLEL_MIN_FACES, _MIN_ROWS_PER_PROCESS = 1000, 500
+#: Exact distances: a group of Dijkstra sources (whose rows derive those of the faces of the
+#: independent set around them) holds at most 1/16 of the faces, so that the processes get their
+#: shares evenly, and a quarter of ``block_bytes`` in float64 rows.
+_GROUPS_AT_LEAST, _GROUPS_PER_BLOCK = 16, 4
 #: Rows of a block that stays in the processor's cache from one elementwise pass to the next.
 CACHE_BLOCK_BYTES = 1 << 20
 
@@ -73,7 +77,8 @@ def geodesic_distances(
     sources = np.flatnonzero(~independent)
     workers = max(1, min(distance_workers(len(sources)) if workers is None else workers, len(sources)))
     if exact:
-        tasks, filled = _exact_tasks(csr, independent, max(1, min(m // 16, block_bytes // (32 * m)))), []
+        group = max(1, min(m // _GROUPS_AT_LEAST, block_bytes // (8 * m * _GROUPS_PER_BLOCK)))
+        tasks, filled = _exact_tasks(csr, independent, group), []
     else:
         rows = max(1, min(block_bytes // (8 * m * workers), -(-len(sources) // workers)))
         tasks, filled = [_Task(sources[first:first + rows]) for first in range(0, len(sources), rows)], independent
@@ -121,7 +126,7 @@ def _exact_tasks(csr: sp.csr_matrix, independent: np.ndarray, group: int) -> lis
 
     The faces outside the set are ordered by the reverse Cuthill-McKee rank of their first
     neighbour in the set (then their own), so the neighbours of a face of the set mostly fall
-    together: 80 % of the set's rows are derived at 5000 faces with groups of 256.
+    together (PSB 42 at 5000 faces, groups of 256: 80 % of the set's rows are derived, 512: 89 %).
     """
     m = len(independent)
     rank = np.empty(m, dtype=np.int64)
