@@ -3,9 +3,8 @@ the choice between candidate affinities, and the number of segments k."""
 
 from __future__ import annotations
 
-import dataclasses
 import numbers
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any, Callable, Sequence
 
 import numpy as np
@@ -219,7 +218,7 @@ def best_factorization(problems: Sequence[AffinityProblem], k: int, params: Para
     -------
     (problem, factors, labels) of the chosen candidate
     """
-    quiet = dataclasses.replace(params, progress=False)
+    quiet = replace(params, progress=False)
 
     def candidate(index: int) -> tuple[float, Factorization, np.ndarray]:
         problem = problems[index]
