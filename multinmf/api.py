@@ -29,6 +29,7 @@ import numpy as np
 from .affinity import AffinityProblem, prepare_affinities
 from .errors import ParameterError
 from .factorize import AUTO_K, Factorization, check_k, factorize_for_k
+from .forks import fork_map
 from .formats import as_mesh
 from .graph import dual_graph
 from .hierarchy import Hierarchy, nest
@@ -189,7 +190,7 @@ class SegmentationSolver:
 
         with timer.stage("choose_k" if k == AUTO_K else params.method):
             k, problem, factors, labels = factorize_for_k(self.problems, k, params, final_labels,
-                                                          self._factorizations)
+                                                          self._factorizations, fork_map)
         return make_segmentation(problem.mesh, labels, factors, k, {**problem.timings, **timer.seconds},
                                  params, info={"chosen_affinity": problem.kind})
 
