@@ -10,7 +10,7 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.csgraph import dijkstra, reverse_cuthill_mckee
 
-from .forks import fork_allowed, start_child, usable_cpus
+from .forks import fork_allowed, reaped, start_child, usable_cpus
 from .graph import DualGraph
 
 #: Fewest Dijkstra sources shared out among processes (fewer take a fraction of a second on one
@@ -88,15 +88,8 @@ def geodesic_distances(
     bounds = [0, *np.searchsorted(done, np.arange(1, workers) * done[-1] / workers) + 1, len(tasks)]
     shares = [tasks[first:last] for first, last in zip(bounds, bounds[1:])]
     children = [start_child(_child_rows, csr, out, share) for share in shares[1:]]
-    try:
+    with reaped(children):
         _dijkstra_rows(csr, out, shares[0], progress)
-    except BaseException:  # interrupted: the children hold nothing but their rows
-        for child in filter(None, children):
-            child.kill()
-        raise
-    finally:
-        for child in filter(None, children):
-            child.join()
     for child, share in zip(children, shares[1:]):
         if child is None or child.exitcode != 0:  # no process could be had, or it died: the rows are done here
             _dijkstra_rows(csr, out, share, progress)

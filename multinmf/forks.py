@@ -4,11 +4,12 @@ all-pairs distances (:mod:`multinmf.distances`) and the factorisations of the ca
 
 from __future__ import annotations
 
+import contextlib
 import multiprocessing
 import os
 import sys
 import threading
-from typing import Any, Callable, Sequence
+from typing import Any, Callable, Iterator, Sequence
 
 from threadpoolctl import threadpool_limits
 
@@ -57,19 +58,27 @@ def fork_map(function: Callable[[Any], Any], items: Sequence[Any]) -> list[Any]:
         sender.close()  # the child's copy is the only one: its end (or death) ends the pipe
         receivers.append(receiver)
     results: list[Any] = []
-    try:
+    with reaped(children):
         with threadpool_limits(limits=1, user_api="blas"):
             results.append(function(items[0]))
         for child, item, receiver in zip(children, items[1:], receivers):
             results.append(_received(child, receiver, function, item))
-    except BaseException:  # interrupted: the children hold nothing but their results
+    return results
+
+
+@contextlib.contextmanager
+def reaped(children: Sequence[multiprocessing.process.BaseProcess | None]) -> Iterator[None]:
+    """Join the started ``children`` (None: not started) at the end of the block, and kill them
+    first if it is interrupted (they hold nothing but their share of the work)."""
+    try:
+        yield
+    except BaseException:
         for child in filter(None, children):
             child.kill()
         raise
     finally:
         for child in filter(None, children):
             child.join()
-    return results
 
 
 def _received(child: multiprocessing.process.BaseProcess | None, receiver: Any,
