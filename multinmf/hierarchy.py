@@ -14,7 +14,6 @@ from dataclasses import dataclass
 from typing import Mapping
 
 import numpy as np
-import scipy.sparse as sp
 
 from .graph import DualGraph
 from .concavity import cut_bend_density
@@ -131,14 +130,18 @@ def _merge_towards(regions: np.ndarray, target: np.ndarray, areas: np.ndarray, i
     """
     regions, n = dense_ids(regions)
     target, n_target = dense_ids(target)
-    overlap = sp.coo_matrix((areas, (regions, target)), shape=(n, n_target)).toarray()
+    overlap = _overlap_rows(regions, target, areas, n)  # sparse: a mesh may have thousands of regions
+    area = np.bincount(regions, weights=areas, minlength=n)
     cut = regions[i] != regions[j]
-    adjacent = {(int(min(a, b)), int(max(a, b))) for a, b in zip(regions[i][cut], regions[j][cut])}
+    ends = np.unique(np.sort(np.stack([regions[i][cut], regions[j][cut]], axis=1), axis=1), axis=0)
+    adjacent = set(map(tuple, ends.tolist()))
     parent = np.arange(n)
     alive = n
     while alive > n_target and adjacent:
-        a, b = max(adjacent, key=lambda p: (_gain(overlap, *p), -p[0], -p[1]))
-        overlap[a] += overlap[b]
+        a, b = max(adjacent, key=lambda p: (_gain(overlap, area, *p), -p[0], -p[1]))
+        for label, shared in overlap[b].items():
+            overlap[a][label] = overlap[a].get(label, 0.0) + shared
+        area[a] += area[b]
         parent[parent == b] = a
         adjacent = {(min(x, y), max(x, y)) for x, y in ((a if p == b else p, a if q == b else q)
                                                        for p, q in adjacent) if x != y}
@@ -146,8 +149,20 @@ def _merge_towards(regions: np.ndarray, target: np.ndarray, areas: np.ndarray, i
     return parent[regions]
 
 
-def _gain(overlap: np.ndarray, a: int, b: int) -> float:
-    return 2.0 * float(overlap[a] @ overlap[b]) - float(overlap[a].sum() * overlap[b].sum())
+def _overlap_rows(regions: np.ndarray, target: np.ndarray, areas: np.ndarray, n: int) -> list[dict[int, float]]:
+    """For each region, the area it shares with each target label it meets."""
+    width = int(target.max()) + 1
+    keys, inverse = np.unique(regions * np.int64(width) + target, return_inverse=True)
+    shared = np.bincount(inverse.ravel(), weights=areas)
+    rows: list[dict[int, float]] = [{} for _ in range(n)]
+    for key, value in zip(keys.tolist(), shared.tolist()):
+        rows[key // width][key % width] = value
+    return rows
+
+
+def _gain(overlap: list[dict[int, float]], area: np.ndarray, a: int, b: int) -> float:
+    together = sum(value * overlap[b].get(label, 0.0) for label, value in overlap[a].items())
+    return 2.0 * together - float(area[a] * area[b])
 
 
 def _pair_strength(labels: np.ndarray, mesh: Mesh, graph: DualGraph, eta: float, angular: str):
