@@ -28,7 +28,7 @@ import numpy as np
 
 from .affinity import AffinityProblem, prepare_affinities
 from .errors import ParameterError
-from .factorize import AUTO_K, Factorization, check_k, factorize_for_k
+from .factorize import AUTO_K, Factorization, Memo, check_k, factorize_for_k
 from .forks import fork_map
 from .formats import as_mesh
 from .graph import dual_graph
@@ -110,7 +110,7 @@ class SegmentationSolver:
         self.mesh = as_mesh(mesh, F).normalized  # extreme scales: an exact power-of-two copy; labels carry over
         self.map_patches = map_patches
         self._timer = Timer()
-        self._factorizations: dict = {}  # (k, params) -> factorisation: each k factorised once
+        self._factorizations: Memo = {}  # each k factorised once
         self.graph = self.proxy = None
         if self.params.resolution == "multires":
             with self._timer.stage("graph"):
@@ -231,10 +231,18 @@ def segment_many(mesh: Any, F: Any = None, n_segments: Sequence[int | str] = (5,
     list of Segmentation
         One per value of ``n_segments``, in order.
     """
-    make_params(params)  # refuse bad parameters before reading the mesh
+    solver, ks = _checked_solver(mesh, F, n_segments, map_patches, params)
+    return solver.segment_many(ks)
+
+
+def _checked_solver(mesh: Any, F: Any, n_segments: Sequence[int | str], map_patches: Callable,
+                    params: dict[str, Any]) -> tuple[SegmentationSolver, list[int | str]]:
+    """The solver of the function twins, every parameter and k checked before the graph and proxy
+    are built (bad parameters before the mesh is even read)."""
+    make_params(params)
     mesh = as_mesh(mesh, F)
     ks = [check_k(k, mesh.n_faces) for k in n_segments]
-    return SegmentationSolver(mesh, map_patches=map_patches, **params).segment_many(ks)
+    return SegmentationSolver(mesh, map_patches=map_patches, **params), ks
 
 
 @with_pipeline_keywords
@@ -258,10 +266,8 @@ def segment_nested(mesh: Any, F: Any = None, n_segments: Sequence[int | str] = (
     -------
     NestedSegmentations
     """
-    make_params(params)  # refuse bad parameters before reading the mesh
-    mesh = as_mesh(mesh, F)
-    ks = [check_k(k, mesh.n_faces) for k in n_segments]
-    return SegmentationSolver(mesh, map_patches=map_patches, **params).segment_nested(ks)
+    solver, ks = _checked_solver(mesh, F, n_segments, map_patches, params)
+    return solver.segment_nested(ks)
 
 
 @with_pipeline_keywords

@@ -130,15 +130,31 @@ def boundary_strengths(regions: np.ndarray, mesh: Mesh, graph: DualGraph, eta: f
     length : (b,) float64 array
         The length of each boundary (mesh units).
     """
+    cut, pairs, boundary = region_boundaries(regions, graph)
+    density, length = cut_bend_density(cut, mesh, graph, eta, angular)
+    total = np.bincount(boundary, weights=length, minlength=len(pairs))
+    bend = np.bincount(boundary, weights=density * length, minlength=len(pairs))
+    return pairs, np.divide(bend, total, out=np.zeros(len(pairs)), where=total > 0), total
+
+
+def region_boundaries(regions: np.ndarray, graph: DualGraph) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The boundaries between adjacent regions.
+
+    Returns
+    -------
+    cut : (e,) bool array
+        The pairs of ``graph`` whose faces lie in different regions.
+    pairs : (b, 2) int64 array
+        The adjacent region pairs ``(a, b)``, ``a < b``, in label order.
+    boundary : (c,) int64 array
+        For each cut pair (in pair order), the row of ``pairs`` it belongs to.
+    """
     regions = np.asarray(regions, dtype=np.int64)
     i, j = graph.pairs.T
     cut = regions[i] != regions[j]
-    density, length = cut_bend_density(cut, mesh, graph, eta, angular)
     ends = np.sort(np.stack([regions[i][cut], regions[j][cut]], axis=1), axis=1)
     pairs, boundary = np.unique(ends, axis=0, return_inverse=True)
-    total = np.bincount(boundary.ravel(), weights=length, minlength=len(pairs))
-    bend = np.bincount(boundary.ravel(), weights=density * length, minlength=len(pairs))
-    return pairs.reshape(-1, 2), np.divide(bend, total, out=np.zeros(len(pairs)), where=total > 0), total
+    return cut, pairs.reshape(-1, 2), boundary.ravel()
 
 
 def weakest_boundary(regions: np.ndarray, mesh: Mesh, graph: DualGraph, eta: float = ETA,

@@ -16,7 +16,7 @@ from typing import Mapping
 import numpy as np
 
 from .graph import DualGraph
-from .concavity import cut_bend_density
+from .concavity import cut_bend_density, region_boundaries
 from .labels import number_by_area
 from .mesh import Mesh, dense_ids
 
@@ -92,7 +92,7 @@ def nest(flat: Mapping[int, np.ndarray], mesh: Mesh, graph: DualGraph, eta: floa
     i, j = graph.pairs.T
     nested = {ks[-1]: number_by_area(np.asarray(flat[ks[-1]]), areas)}
     for finer, k in zip(ks[::-1], ks[-2::-1]):
-        nested[k] = number_by_area(_merge_towards(nested[finer], np.asarray(flat[k]), areas, i, j), areas)
+        nested[k] = number_by_area(_merge_towards(nested[finer], np.asarray(flat[k]), areas, graph), areas)
     for coarser, k in zip(ks, ks[1:]):
         nested[k] = _keep_parent_ids(nested[k], nested[coarser], areas)
     strength = _pair_strength(nested[ks[-1]], mesh, graph, eta, angular)
@@ -119,8 +119,7 @@ def _keep_parent_ids(fine: np.ndarray, coarse: np.ndarray, areas: np.ndarray) ->
     return new_id[fine]
 
 
-def _merge_towards(regions: np.ndarray, target: np.ndarray, areas: np.ndarray, i: np.ndarray,
-                   j: np.ndarray) -> np.ndarray:
+def _merge_towards(regions: np.ndarray, target: np.ndarray, areas: np.ndarray, graph: DualGraph) -> np.ndarray:
     """Merge adjacent regions, one pair at a time, towards the labels ``target``, until there
     are no more regions than ``target`` has, or no adjacent pair is left.
 
@@ -132,9 +131,7 @@ def _merge_towards(regions: np.ndarray, target: np.ndarray, areas: np.ndarray, i
     target, n_target = dense_ids(target)
     overlap = _overlap_rows(regions, target, areas, n)  # sparse: a mesh may have thousands of regions
     area = np.bincount(regions, weights=areas, minlength=n)
-    cut = regions[i] != regions[j]
-    ends = np.unique(np.sort(np.stack([regions[i][cut], regions[j][cut]], axis=1), axis=1), axis=0)
-    adjacent = set(map(tuple, ends.tolist()))
+    adjacent = set(map(tuple, region_boundaries(regions, graph)[1].tolist()))
     parent = np.arange(n)
     alive = n
     while alive > n_target and adjacent:
