@@ -1,10 +1,12 @@
-"""Independent work shared out among forked processes (Linux), each on one core: the rows of the
-all-pairs distances (:mod:`multinmf.distances`) and the factorisations of the candidate affinities
-(:func:`multinmf.factorize.best_factorization`)."""
+"""Independent work shared out among the cores, each on one BLAS thread: in forked processes
+(Linux) the rows of the all-pairs distances (:mod:`multinmf.distances`) and the factorisations of
+the candidate affinities at full resolution (:func:`fork_map`); in threads the proxy's candidates
+(:func:`thread_map`), whose work is BLAS products that release the GIL."""
 
 from __future__ import annotations
 
 import contextlib
+from concurrent.futures import ThreadPoolExecutor
 import multiprocessing
 import os
 import sys
@@ -64,6 +66,23 @@ def fork_map(function: Callable[[Any], Any], items: Sequence[Any]) -> list[Any]:
         for child, item, receiver in zip(children, items[1:], receivers):
             results.append(_received(child, receiver, function, item))
     return results
+
+
+def thread_map(function: Callable[[Any], Any], items: Sequence[Any]) -> list[Any]:
+    """``[function(item) for item in items]``, the items computed at once in threads, one per usable
+    CPU, with BLAS on one thread each.
+
+    For work that is mostly BLAS (which releases the GIL) on small operands: a 3000-face proxy's
+    products gain little from a second BLAS thread, and a thread shares the process's memory, where
+    a forked child would count every page it maps once more in the resident sets of the run's
+    processes. Exceptions propagate as from the list comprehension (the first item's first).
+    """
+    items = list(items)
+    workers = min(len(items), usable_cpus())
+    if workers < 2:
+        return [function(item) for item in items]
+    with threadpool_limits(limits=1, user_api="blas"), ThreadPoolExecutor(workers) as pool:
+        return list(pool.map(function, items))
 
 
 @contextlib.contextmanager

@@ -60,15 +60,17 @@ class DualGraph:
     edge_vertices: np.ndarray
     n_faces: int
 
-    def components(self) -> tuple[int, np.ndarray]:
-        """Connected components: ``(count, (m,) int labels)``, numbered in the order of their lowest face."""
+    def components(self, within: np.ndarray | None = None) -> tuple[int, np.ndarray]:
+        """Connected components over every pair, or over the pairs where ``within`` ((e,) bool) is
+        True: ``(count, (m,) int labels)``, numbered in the order of their lowest face."""
         m = self.n_faces
+        pairs = self.pairs if within is None else self.pairs[within]
         index_type = np.int32 if m < 2**31 else np.int64
         indptr = np.zeros(m + 1, dtype=index_type)
-        np.cumsum(np.bincount(self.pairs[:, 0], minlength=m), out=indptr[1:])
+        np.cumsum(np.bincount(pairs[:, 0], minlength=m), out=indptr[1:])
         # each pair once, as (i, j): the pairs are sorted by i already, and undirected components
         # need no symmetric pattern
-        upper = sp.csr_matrix((np.ones(len(self.pairs)), self.pairs[:, 1].astype(index_type), indptr), shape=(m, m))
+        upper = sp.csr_matrix((np.ones(len(pairs)), pairs[:, 1].astype(index_type), indptr), shape=(m, m))
         return connected_components(upper, directed=False)
 
     def adjacency(self, weights: np.ndarray | None = None) -> sp.csr_matrix:
@@ -97,7 +99,7 @@ class DualGraph:
         index_type = np.int32 if m < 2**31 else np.int64
         # the pairs are sorted by (i, j), so row r holds the pairs (i, r) in the order of i, then
         # the pairs (r, j) in pair order; only the first part needs a sort (by j, stable)
-        below = _stable_order(j, m)
+        below = sorted_with_order(j, m)[1]
         count_below, count_above = np.bincount(j, minlength=m), np.bincount(i, minlength=m)
         indptr = np.zeros(m + 1, dtype=index_type)
         np.cumsum(count_below + count_above, out=indptr[1:])
@@ -109,15 +111,51 @@ class DualGraph:
         return indptr, indices, entry_pair
 
 
-def _stable_order(keys: np.ndarray, n_keys: int) -> np.ndarray:
-    """The indices that sort ``keys``, non-negative integers below ``n_keys``, stably (equal keys
-    in index order): one sort of ``(key, index)`` packed in an int64 instead of a stable argsort."""
-    shift = max(len(keys) - 1, 0).bit_length()
-    if max(n_keys - 1, 0).bit_length() + shift > 63:
-        return np.argsort(keys, kind="stable")
-    packed = (keys.astype(np.int64) << shift) | np.arange(len(keys))
-    packed.sort()
-    return packed & ((1 << shift) - 1)
+#: :func:`sorted_with_order` splits the keys into at most 2 ** this many buckets (more: an argsort).
+_MAX_BUCKET_BITS = 12
+
+
+def sorted_with_order(keys: np.ndarray, n_keys: int) -> tuple[np.ndarray, np.ndarray]:
+    """``(keys[order], order)`` with ``keys[order]`` sorted and equal keys in index order, for
+    non-negative int64 ``keys`` below ``n_keys``.
+
+    NumPy sorts values several times faster than it argsorts them (32M int64 keys: 0.43 s against
+    5.1 s), so ``(key, index)`` pairs are sorted packed in one int64. When a key and an index do not
+    fit in 63 bits together, the keys are first split by their top bits (a radix sort of small
+    integers, stable) and each bucket is sorted packed on its keys' lower bits.
+    """
+    keys = np.asarray(keys, dtype=np.int64)
+    n = len(keys)
+    index_bits = max(n - 1, 0).bit_length()
+    key_bits = max(n_keys - 1, 0).bit_length()
+    bucket_bits = max(key_bits + index_bits - 63, 0)
+    if bucket_bits > _MAX_BUCKET_BITS:
+        order = np.argsort(keys, kind="stable")
+        return keys.take(order), order
+    index_mask = (1 << index_bits) - 1
+    if bucket_bits == 0:
+        packed = keys << index_bits
+        packed |= np.arange(n)
+        packed.sort()
+        return packed >> index_bits, packed & index_mask
+    low_bits = key_bits - bucket_bits
+    bucket = (keys >> low_bits).astype(np.uint16)
+    by_bucket = np.argsort(bucket, kind="stable")
+    bounds = np.zeros((1 << bucket_bits) + 1, dtype=np.int64)
+    np.cumsum(np.bincount(bucket, minlength=1 << bucket_bits), out=bounds[1:])
+    del bucket
+    sorted_keys, order = np.empty_like(keys), np.empty(n, dtype=np.int64)
+    for b in np.flatnonzero(np.diff(bounds)):
+        index = by_bucket[bounds[b]:bounds[b + 1]]
+        packed = keys.take(index)
+        packed &= (1 << low_bits) - 1
+        packed <<= index_bits
+        packed |= index
+        packed.sort()
+        np.bitwise_and(packed, index_mask, out=order[bounds[b]:bounds[b + 1]])
+        packed >>= index_bits
+        np.bitwise_or(packed, int(b) << low_bits, out=sorted_keys[bounds[b]:bounds[b + 1]])
+    return sorted_keys, order
 
 
 def dual_graph(mesh: Mesh) -> DualGraph:
@@ -143,51 +181,58 @@ def dual_graph(mesh: Mesh) -> DualGraph:
     keep = lo != hi  # an edge of a degenerate face joining a vertex to itself
     del lo, hi
     if keep.all():
-        order = np.argsort(key)
-        key.sort()
+        key, order = sorted_with_order(key, 1 << 2 * vertex_bits)
     else:
         kept = np.flatnonzero(keep)
-        key = key[kept]
-        order = kept[np.argsort(key)]
-        key.sort()
+        key, order = sorted_with_order(key[kept], 1 << 2 * vertex_bits)
+        order = kept.take(order)
     if len(order) == 0:
         return DualGraph(np.zeros((0, 2), np.int64), np.zeros((0, 2), np.int64), m)
     starts = np.flatnonzero(np.r_[True, key[1:] != key[:-1]])
     sizes = np.diff(np.r_[starts, len(order)])
 
-    first, second, shared, group_sizes = [], [], [], []
+    first, second, corner, shared, group_sizes = [], [], [], [], []
     for size in np.flatnonzero(np.bincount(sizes)[2:]) + 2:
         group_starts = starts[sizes == size]
         if size == 2:  # the manifold case
             shared.append(key.take(group_starts))
-            a = order.take(group_starts)
-            a //= 3  # half-edge 3 f + c belongs to face f
+            a = order.take(group_starts)  # half-edge 3 f + c: corner c of face f
             group_starts += 1
             b = order.take(group_starts)
+            low = np.minimum(a, b)  # the half-edge of the lower face
+            np.maximum(a, b, out=b)
             b //= 3
-            first.append(np.minimum(a, b))
-            second.append(np.maximum(a, b, out=b))
+            a = low // 3
+            low -= 3 * a
+            first.append(a)
+            second.append(b)
+            corner.append(low)
         else:
             members = order[group_starts[:, None] + np.arange(size)] // 3
             edge = _unpack(key.take(group_starts), vertex_bits)
             ring = _fan_ring(mesh.normalized.vertices, F, edge, members)
-            nxt = np.roll(ring, -1, axis=1)
-            first.append(np.minimum(ring, nxt).ravel())
-            second.append(np.maximum(ring, nxt).ravel())
+            low = np.minimum(ring, np.roll(ring, -1, axis=1))
+            first.append(low.ravel())
+            second.append(np.maximum(ring, np.roll(ring, -1, axis=1)).ravel())
+            corner.append(_edge_corner(F, low, edge).ravel())
             shared.append(np.repeat(key.take(group_starts), size))
         group_sizes.append((size, len(first[-1])))
     del key, order, starts, sizes
     if not first:
         return DualGraph(np.zeros((0, 2), np.int64), np.zeros((0, 2), np.int64), m)
-    i, j, shared = (np.concatenate(x) if len(x) > 1 else x[0] for x in (first, second, shared))
+    i, j, corner, shared = (np.concatenate(x) if len(x) > 1 else x[0] for x in (first, second, corner, shared))
     valid = i != j
     if not valid.all():
-        i, j, shared = i[valid], j[valid], shared[valid]
+        i, j, corner, shared = i[valid], j[valid], corner[valid], shared[valid]
     face_bits = max(m - 1, 1).bit_length()
     pair_key = i << face_bits  # the pair (i, j) packed as i << face_bits | j
     pair_key |= j
-    order = np.argsort(pair_key)
-    sorted_keys = pair_key.take(order)
+    # the pair with the corner of face i where the shared edge starts: sorted as values (no
+    # argsort), the corner then gives the shared edge
+    tagged = pair_key << 2
+    tagged |= corner
+    tagged.sort()
+    sorted_keys = tagged >> 2
     if (sorted_keys[1:] == sorted_keys[:-1]).any():
         # faces sharing several edges (duplicate faces): keep the shared edge of the smallest
         # edge group, then the lowest edge
@@ -197,7 +242,34 @@ def dual_graph(mesh: Mesh) -> DualGraph:
         sorted_keys = pair_key.take(order)
         first_of_pair = np.r_[True, sorted_keys[1:] != sorted_keys[:-1]]
         order, sorted_keys = order[first_of_pair], sorted_keys[first_of_pair]
-    return DualGraph(_unpack(sorted_keys, face_bits), _unpack(shared.take(order), vertex_bits), m)
+        return DualGraph(_unpack(sorted_keys, face_bits), _unpack(shared.take(order), vertex_bits), m)
+    del pair_key, shared, i, j, corner
+    pairs = _unpack(sorted_keys, face_bits)
+    return DualGraph(pairs, _corner_edges(F, pairs[:, 0], tagged & 3), m)
+
+
+def _edge_corner(faces: np.ndarray, members: np.ndarray, edge: np.ndarray) -> np.ndarray:
+    """(g, s) corner of each of the ``members`` (g, s) faces where the ``edge`` (g, 2) of its row
+    (``lo < hi``) starts (half-edge ``c`` joins corners ``c`` and ``c + 1``)."""
+    a = faces[members]
+    b = np.roll(a, -1, axis=2)
+    lo, hi = np.minimum(a, b), np.maximum(a, b)
+    return np.argmax((lo == edge[:, None, :1]) & (hi == edge[:, None, 1:]), axis=2)
+
+
+def _corner_edges(faces: np.ndarray, face: np.ndarray, corner: np.ndarray) -> np.ndarray:
+    """(e, 2) int64 ``(lo, hi)`` vertices of half-edge ``corner`` of each ``face``."""
+    flat = faces.ravel()
+    at = 3 * face
+    start = flat.take(at + corner)
+    corner = corner + 1
+    corner[corner == 3] = 0
+    at += corner
+    end = flat.take(at)
+    out = np.empty((len(face), 2), dtype=np.int64)
+    np.minimum(start, end, out=out[:, 0])
+    np.maximum(start, end, out=out[:, 1])
+    return out
 
 
 def _half_edges(faces: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:

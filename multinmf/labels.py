@@ -12,7 +12,7 @@ import heapq
 
 import numpy as np
 import scipy.sparse as sp
-from scipy.sparse.csgraph import connected_components, dijkstra
+from scipy.sparse.csgraph import dijkstra
 from scipy.spatial import cKDTree
 
 from .graph import CREASE_ANGLE, DualGraph, edge_bend, shared_edge_lengths
@@ -42,10 +42,7 @@ def split_disconnected(labels: np.ndarray, graph: DualGraph) -> np.ndarray:
         Labels ``0..r-1``, one per connected region.
     """
     i, j = graph.pairs.T
-    same = labels[i] == labels[j]
-    m = len(labels)
-    adjacency = sp.csr_matrix((np.ones(int(same.sum()), dtype=np.int8), (i[same], j[same])), shape=(m, m))
-    _, regions = connected_components(adjacency, directed=False)
+    _, regions = graph.components(labels[i] == labels[j])
     return regions.astype(np.int64)
 
 
@@ -218,9 +215,7 @@ def crease_patches(mesh: Mesh, graph: DualGraph, angle: float = CREASE_ANGLE) ->
     i, j = graph.pairs.T
     normals = mesh.normalized.face_normals
     smooth = np.einsum("ij,ij->i", normals[i], normals[j]) > np.cos(np.radians(angle))
-    adjacency = sp.coo_matrix((np.ones(int(smooth.sum()), dtype=np.int8), (i[smooth], j[smooth])),
-                              shape=(mesh.n_faces, mesh.n_faces))
-    count, patch = connected_components(adjacency, directed=False)
+    count, patch = graph.components(smooth)
     return count, patch, smooth
 
 

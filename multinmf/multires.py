@@ -19,6 +19,7 @@ from scipy.spatial import cKDTree
 from .affinity import PROXY_ADVICE, AffinityProblem, prepare_affinities
 from .decimate import decimate_parts
 from .factorize import AUTO_K, Factorization, Memo, factorize_for_k
+from .forks import thread_map
 from .graph import DualGraph
 from .labels import absorb_fragments, argmax_labels, cad_patches, finalize_labels, snap_to_creases
 from .mesh import Mesh
@@ -204,13 +205,14 @@ def factorize_proxy(problems: Sequence[AffinityProblem], k: int | str, params: P
                     memo: Memo | None = None) -> tuple[int, AffinityProblem, Factorization, np.ndarray]:
     """Choose k and factorise the proxy's problems: ``(k, problem, factors, proxy_labels)``, the
     best problem and its factors, and its argmax labels with small fragments absorbed (``memo``:
-    see :func:`multinmf.factorize.factorize_for_k`)."""
+    see :func:`multinmf.factorize.factorize_for_k`); the candidates are factorised at once, in
+    threads (:func:`multinmf.forks.thread_map`)."""
     def proxy_labels_of(problem, factors):
         return absorb_fragments(argmax_labels(factors.memberships), problem.mesh, problem.graph,
                                 params.min_region_fraction)
 
     with timer.stage("choose_k" if k == AUTO_K else params.method):
-        return factorize_for_k(problems, k, params, proxy_labels_of, memo)
+        return factorize_for_k(problems, k, params, proxy_labels_of, memo, thread_map)
 
 
 def segment_with_proxy(mesh: Mesh, graph: DualGraph, proxy: Proxy, problems: Sequence[AffinityProblem], k: int | str,

@@ -189,10 +189,7 @@ def band_patches(mesh: Mesh, graph: DualGraph, band: np.ndarray, cell: float) ->
     """
     cells = _cell_keys(mesh.face_centroids, cell)[0]
     i, j = graph.pairs.T
-    keep = band[i] & band[j] & (cells[i] == cells[j])
-    adjacency = graph.adjacency(keep.astype(np.float64))
-    adjacency.eliminate_zeros()
-    _, patch = connected_components(adjacency, directed=False)
+    _, patch = graph.components(band[i] & band[j] & (cells[i] == cells[j]))
     patch = np.where(band, patch, -1)
     ids = np.unique(patch[band], return_inverse=True)[1].ravel()
     patch[band] = ids

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 
@@ -110,6 +111,20 @@ def test_the_program_freezes_its_objects_so_that_the_exit_skips_tracing_them(mon
         assert main() == 0 and gc.get_freeze_count() > 0
     finally:
         gc.unfreeze()
+
+
+@pytest.mark.parametrize("preset, expected", [(None, "0 False"), ("1", "1 True")])
+def test_the_program_turns_numpys_huge_page_advice_off_unless_the_user_chose(preset, expected):
+    # in a child: the switch is process-wide; _set_madvise_hugepage returns the setting it replaces
+    probe = ("import sys, os; from multinmf.cli import main; sys.argv = ['multinmf', '--version']; main(); "
+             "import numpy; core = getattr(numpy, '_core', None) or numpy.core; "
+             "print(os.environ.get('NUMPY_MADVISE_HUGEPAGE'), core.multiarray._set_madvise_hugepage(True))")
+    env = {key: value for key, value in os.environ.items() if key != "NUMPY_MADVISE_HUGEPAGE"}
+    if preset is not None:
+        env["NUMPY_MADVISE_HUGEPAGE"] = preset
+    run = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, env=env)
+    assert run.returncode == 0, run.stderr
+    assert run.stdout.split("\n")[-2] == expected
 
 
 def test_mixed_triangles_and_quads_get_one_label_per_file_face(tmp_path):

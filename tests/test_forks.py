@@ -1,4 +1,4 @@
-"""fork_map: independent items computed at once in forked processes, with the fallbacks."""
+"""fork_map and thread_map: independent items computed at once (forked processes, threads), with the fallbacks."""
 
 import os
 import threading
@@ -8,7 +8,7 @@ import pytest
 from threadpoolctl import threadpool_info
 
 from multinmf import forks
-from multinmf.forks import fork_map, usable_cpus
+from multinmf.forks import fork_map, thread_map, usable_cpus
 
 PARENT = os.getpid()
 needs_two_cpus = pytest.mark.skipif(usable_cpus() < 2 or not forks.fork_allowed(), reason="one CPU or no fork")
@@ -59,3 +59,26 @@ def test_off_the_main_thread_the_items_run_in_turn_here():
     thread.start()
     thread.join()
     assert [pid for pid, _, _ in seen] == [PARENT, PARENT]
+
+
+def in_which_thread(item):
+    """The thread, its BLAS threads and a result of ``item``."""
+    blas = [pool["num_threads"] for pool in threadpool_info() if pool["user_api"] == "blas"]
+    return threading.get_ident(), blas, np.arange(item) * 2.0
+
+
+@pytest.mark.skipif(usable_cpus() < 2, reason="one CPU")
+def test_thread_map_runs_the_items_in_threads_on_one_blas_thread_in_order():
+    blas_before = [pool["num_threads"] for pool in threadpool_info() if pool["user_api"] == "blas"]
+    results = thread_map(in_which_thread, [3, 4, 5])
+    assert [len(result) for _, _, result in results] == [3, 4, 5]
+    assert all(np.array_equal(result, np.arange(n) * 2.0) for (_, _, result), n in zip(results, [3, 4, 5]))
+    assert threading.get_ident() not in {thread for thread, _, _ in results}
+    assert {threads for _, blas, _ in results for threads in blas} <= {1}
+    assert [pool["num_threads"] for pool in threadpool_info() if pool["user_api"] == "blas"] == blas_before
+
+
+def test_thread_map_raises_an_items_error_and_computes_one_item_here():
+    with pytest.raises(ValueError, match="two"):
+        thread_map(fail_on_two, [1, 2])
+    assert thread_map(in_which_thread, [2])[0][0] == threading.get_ident()

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from multinmf import datasets
-from multinmf.graph import dual_graph
+from multinmf.graph import dual_graph, sorted_with_order
 from multinmf.mesh import from_arrays
 
 
@@ -63,3 +63,22 @@ def test_fans_duplicates_and_degenerate_faces_keep_their_rules():
         assert u < v and {u, v} <= set(welded[i].tolist()) & set(welded[j].tolist())
     originals = np.arange(10, 20)
     assert np.isin(originals * mesh.n_faces + len(F) + originals, keys).all()  # each duplicate linked to its original
+
+
+@pytest.mark.parametrize("key_bits, n", [(1, 5000), (20, 5000), (50, 5000), (55, 5000), (60, 5000), (62, 1 << 20)])
+def test_sorted_with_order_is_a_stable_argsort(key_bits, n):
+    # 5000 keys need 13 index bits: up to 50 key bits one packed sort, 55 and 60 the bucketed
+    # sorts (5 and 10 bits of buckets, many left empty); 62 bits and 2**20 keys need more buckets
+    # than allowed, so an argsort
+    rng = np.random.default_rng(key_bits)
+    keys = rng.integers(0, 1 << key_bits, n)
+    keys[::7] = keys[0]  # ties
+    sorted_keys, order = sorted_with_order(keys, 1 << key_bits)
+    expected = np.argsort(keys, kind="stable")
+    assert order.dtype == np.int64 and np.array_equal(order, expected)
+    assert np.array_equal(sorted_keys, keys[expected])
+
+
+def test_sorted_with_order_of_nothing():
+    sorted_keys, order = sorted_with_order(np.zeros(0, dtype=np.int64), 1 << 40)
+    assert len(sorted_keys) == 0 and len(order) == 0
