@@ -6,14 +6,14 @@ the candidate affinities at full resolution (:func:`fork_map`); in threads the p
 from __future__ import annotations
 
 import contextlib
-from concurrent.futures import ThreadPoolExecutor
 import multiprocessing
 import os
 import sys
 import threading
+from concurrent.futures import ThreadPoolExecutor
 from typing import Any, Callable, Iterator, Sequence
 
-from threadpoolctl import threadpool_limits
+from threadpoolctl import threadpool_info, threadpool_limits
 
 
 def fork_allowed() -> bool:
@@ -25,8 +25,12 @@ def fork_allowed() -> bool:
 
 
 def usable_cpus() -> int:
-    """The processors this process may run on."""
-    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+    """The processors this process may run on, and no more than the BLAS threads allowed now
+    (``threadpool_limits``, the command line's ``--threads``): a user who caps the threads caps the
+    processes and threads the work is shared among too."""
+    cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+    blas = [pool["num_threads"] for pool in threadpool_info() if pool["user_api"] == "blas"]
+    return max(1, min([cpus, *blas]))
 
 
 def start_child(target: Callable[..., None], *args: Any) -> multiprocessing.process.BaseProcess | None:

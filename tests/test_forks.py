@@ -5,7 +5,7 @@ import threading
 
 import numpy as np
 import pytest
-from threadpoolctl import threadpool_info
+from threadpoolctl import threadpool_info, threadpool_limits
 
 from multinmf import forks
 from multinmf.forks import fork_map, thread_map, usable_cpus
@@ -82,3 +82,10 @@ def test_thread_map_raises_an_items_error_and_computes_one_item_here():
     with pytest.raises(ValueError, match="two"):
         thread_map(fail_on_two, [1, 2])
     assert thread_map(in_which_thread, [2])[0][0] == threading.get_ident()
+
+
+def test_capped_blas_threads_cap_the_processes_and_threads():
+    with threadpool_limits(limits=1, user_api="blas"):
+        assert usable_cpus() == 1
+        assert thread_map(in_which_thread, [1, 2])[1][0] == threading.get_ident()
+        assert fork_map(where_and_what, [1, 2])[1][0] == PARENT

@@ -46,7 +46,9 @@ def add_parser(commands: Any) -> argparse.ArgumentParser:
     seg.add_argument("--html", type=Path, help="write a self-contained page to explore the segmentation "
                                                "in a browser (one page for every k)")
     add_up_option(seg)
-    seg.add_argument("--threads", type=positive_int, help="cap BLAS threads")
+    seg.add_argument("--threads", type=positive_int,
+                     help="cores to use: BLAS threads, and the processes and threads that share the distances "
+                          "and the candidate affinities (default all)")
     seg.add_argument("--max-faces", type=positive_int,
                      help="refuse meshes with more faces, checked from the file header before the mesh "
                           "is read (default: none; a binary PLY mesh over --max-memory / "
