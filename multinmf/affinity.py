@@ -12,6 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .errors import MemoryBudgetError
+from .forks import thread_map
 from .distances import CACHE_BLOCK_BYTES, anonymous_matrix, full_distance_bytes, geodesic_distances
 from .graph import DELTA, ETA, DualGraph, dual_graph, local_distances
 from .mesh import Mesh
@@ -267,14 +268,15 @@ def prepare_affinities(
         weights = local_distances(mesh, graph, delta=delta, eta=eta, angular=angular)
     with timer.stage("distances"), progress_bar(mesh.n_faces, "distances", progress) as bar:
         G = geodesic_distances(graph, weights, exact=exact_distances, progress=bar.update)
-    problems = []
-    for n, kind in enumerate(kinds, 1):
-        with timer.stage("affinity"):
-            A = affinity_inplace(G if n == len(kinds) else _copy(G), kind, sigma)
-            if area_weighted:
-                weight_by_area(A, mesh.face_areas)
-            row_scale = 1.0 / degrees(A)
-        problems.append(AffinityProblem(mesh, graph, A, row_scale, {}, kind))
-    for problem in problems:
-        problem.timings = dict(timer.seconds)
-    return problems
+    def affinity_of(kind_and_distances: tuple[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+        kind, distances = kind_and_distances
+        A = affinity_inplace(distances, kind, sigma)
+        if area_weighted:
+            weight_by_area(A, mesh.face_areas)
+        return A, 1.0 / degrees(A)
+
+    with timer.stage("affinity"):  # the kinds at once: NumPy's element-wise passes release the GIL
+        distances = [_copy(G) for _ in kinds[1:]] + [G]
+        made = thread_map(affinity_of, list(zip(kinds, distances)))
+    return [AffinityProblem(mesh, graph, A, row_scale, dict(timer.seconds), kind)
+            for kind, (A, row_scale) in zip(kinds, made)]
