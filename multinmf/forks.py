@@ -1,7 +1,8 @@
 """Independent work shared out among the cores, each on one BLAS thread: in forked processes
 (Linux) the rows of the all-pairs distances (:mod:`multinmf.distances`) and the factorisations of
-the candidate affinities at full resolution (:func:`fork_map`); in threads the proxy's candidates
-(:func:`thread_map`), whose work is BLAS products that release the GIL."""
+the candidate affinities at full resolution (:func:`fork_map`); in threads the candidate
+affinities themselves and the proxy's factorisations of them (:func:`thread_map`), whose work is
+NumPy element-wise passes and BLAS products, which release the GIL."""
 
 from __future__ import annotations
 
@@ -76,10 +77,11 @@ def thread_map(function: Callable[[Any], Any], items: Sequence[Any]) -> list[Any
     """``[function(item) for item in items]``, the items computed at once in threads, one per usable
     CPU, with BLAS on one thread each.
 
-    For work that is mostly BLAS (which releases the GIL) on small operands: a 3000-face proxy's
-    products gain little from a second BLAS thread, and a thread shares the process's memory, where
-    a forked child would count every page it maps once more in the resident sets of the run's
-    processes. Exceptions propagate as from the list comprehension (the first item's first).
+    For work that releases the GIL (NumPy's element-wise passes, BLAS) on operands of a few MB: a
+    3000-face proxy's products gain little from a second BLAS thread, and a thread shares the
+    process's memory, where a forked child would count every page it maps once more in the resident
+    sets of the run's processes. Exceptions propagate as from the list comprehension (the first
+    item's first).
     """
     items = list(items)
     workers = min(len(items), usable_cpus())
