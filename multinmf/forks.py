@@ -77,11 +77,10 @@ def thread_map(function: Callable[[Any], Any], items: Sequence[Any]) -> list[Any
     """``[function(item) for item in items]``, the items computed at once in threads, one per usable
     CPU, with BLAS on one thread each.
 
-    For work that releases the GIL (NumPy's element-wise passes, BLAS): a
-    3000-face proxy's products gain little from a second BLAS thread, and a thread shares the
-    process's memory, where a forked child would count every page it maps once more in the resident
-    sets of the run's processes. Exceptions propagate as from the list comprehension (the first
-    item's first).
+    For work that releases the GIL (NumPy's element-wise passes, BLAS): a 3000-face proxy's
+    products gain little from a second BLAS thread, and a thread shares the process's memory, where
+    a forked child would count every page it maps once more in the resident sets of the run's
+    processes. Exceptions propagate as from the list comprehension (the first item's first).
     """
     items = list(items)
     workers = min(len(items), usable_cpus())
