@@ -24,7 +24,7 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components
 
-from .mesh import Mesh
+from .mesh import Mesh, blocks
 from .validation import check_choice
 
 #: Local distances are floored at this fraction of their mean: scipy's graph routines treat a
@@ -350,12 +350,16 @@ def edge_bend(mesh: Mesh, pairs: np.ndarray, eta: float, angular: str) -> np.nda
         Non-negative bends.
     """
     check_choice("angular", angular, ANGULAR_TERMS)
-    i, j = pairs.T
     c, n = mesh.face_centroids, mesh.face_normals
-    concave = np.einsum("ij,ij->i", c[j] - c[i], n[i] - n[j]) > 0
-    cosine = np.einsum("ij,ij->i", n[i], n[j])
-    bend = np.arccos(np.clip(cosine, -1.0, 1.0)) if angular == "angle" else 1.0 - cosine
-    return np.where(concave, 1.0, eta) * bend
+    bend = np.empty(len(pairs))
+    for block in blocks(len(pairs)):  # small gathers: (e, 3) copies of every pair cost 2x the time
+        i, j = pairs[block, 0], pairs[block, 1]
+        ni, nj = n.take(i, axis=0), n.take(j, axis=0)
+        concave = np.einsum("ij,ij->i", c.take(j, axis=0) - c.take(i, axis=0), ni - nj) > 0
+        cosine = np.einsum("ij,ij->i", ni, nj)
+        turn = np.arccos(np.clip(cosine, -1.0, 1.0)) if angular == "angle" else 1.0 - cosine
+        bend[block] = np.where(concave, 1.0, eta) * turn
+    return bend
 
 
 def local_distances(
