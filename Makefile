@@ -57,6 +57,7 @@ evaluate: install
 
 experiments: install
 	$(BIN)/python experiments/auto_k.py
+	$(BIN)/python experiments/one_k_levers.py
 	$(BIN)/python experiments/multires_agreement.py
 	$(BIN)/python experiments/refinement.py
 	$(BIN)/python experiments/nmf_vs_spectral.py
