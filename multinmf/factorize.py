@@ -28,11 +28,12 @@ AUTO_K_POWER = 0.7
 #: decrease of 0.3 % (about 60 % of the solver's 1e-3 iterations; 1e-2 moved some models' labels)
 #: and NNDSVD takes its SVD from a randomized range finder (the same singular vectors to four
 #: digits from 6 block products instead of ARPACK's ~43 single-vector ones). Full resolution keeps
-#: the solver's settings. At both, the iterations read only the blocks on and above the diagonal
-#: of the affinity (``blocked``, :func:`multinmf.nmf.symmetric_matmul`: 0.63x the CPU time of a
-#: product at 5000 faces, the same labels on PSB 42 and the synthetic shapes; at the proxy, 0.63x
-#: the NMF's time on one BLAS thread and the same iterations and argmax labels for both candidate
-#: affinities of PSB 1, 21, 42, 101, 201, 301, 341 and 381 at their most common human k).
+#: the solver's settings, and its iterations read only the blocks on and above the diagonal of the
+#: affinity (``blocked``, :func:`multinmf.nmf.symmetric_matmul`: 0.63x the CPU time of a product at
+#: 5000 faces, the same labels on PSB 42 and the synthetic shapes). The proxy keeps BLAS's products:
+#: blocked, its NMF took 0.63x the time on one thread, but with its two candidates factorised at
+#: once in threads (:func:`multinmf.forks.thread_map`) whole runs took 1.14x the wall time (PSB 1;
+#: probably the GIL, held by the loop over the 78 block pairs of a 3000-face matrix).
 PROXY_TOL = 3e-3
 PROXY_SVD = "randomized"
 
@@ -173,9 +174,10 @@ def _factorize_block(affinity: np.ndarray, row_scale: np.ndarray, k: int, params
         return Factorization(result.memberships, None, np.zeros(0), 0)
     options = {name: getattr(params, name) for name in ("sparsity", "mu", "max_iter", "tol")
                if getattr(params, name) is not None}
-    options = {"blocked": True, **options}
     if params.resolution == "multires":  # the proxy's NMF (the refinement's patches call sparse_nmf)
         options = {"tol": PROXY_TOL, "svd": PROXY_SVD, **options}
+    else:
+        options = {"blocked": True, **options}
     runs = restarts(params)
     total = None if params.max_iter is None else params.max_iter * len(runs)
     with progress_bar(total, f"NMF k={k}", params.progress, unit="it") as bar:
