@@ -268,6 +268,7 @@ def prepare_affinities(
         weights = local_distances(mesh, graph, delta=delta, eta=eta, angular=angular)
     with timer.stage("distances"), progress_bar(mesh.n_faces, "distances", progress) as bar:
         G = geodesic_distances(graph, weights, exact=exact_distances, progress=bar.update)
+
     def affinity_of(kind_and_distances: tuple[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
         kind, distances = kind_and_distances
         A = affinity_inplace(distances, kind, sigma)

@@ -12,6 +12,7 @@ from ..evaluate import K_MODES
 from ..params import DEFAULTS
 from .options import add_pipeline_options, flag_of, pipeline_params
 
+
 def add_parser(commands: Any) -> argparse.ArgumentParser:
     ev = commands.add_parser("evaluate", help="score a method on the Princeton benchmark")
     ev.add_argument("--psb", type=Path, required=True, help="benchmark folder (models.tsv, off/, seg/)")
