@@ -30,6 +30,10 @@ from .refine import refine_boundaries
 
 #: Cells of the tile grid at most (the grid's cells grow beyond the halo width to stay under it).
 MAX_CELLS = 1 << 21
+#: Halo records spooled at a time (about 60 bytes of temporaries each): where small tiles sit in
+#: wide halos, a face goes to the halos of a dozen tiles (42.6M faces at a 2 GiB budget: 187
+#: tiles, five halo records a face), and a whole block's records took 2.5 GB.
+SPOOL_HALO_RECORDS = 1 << 21
 
 
 @dataclass(frozen=True, eq=False)
@@ -143,9 +147,10 @@ def spool_record(n_vertices: int, n_faces: int) -> np.dtype:
 
 
 def spool_tiles(grid: TileGrid, cell_of_face: np.ndarray, face_blocks: Iterable[tuple[int, np.ndarray]],
-                record: np.dtype, directory: Path) -> None:
+                record: np.dtype, directory: Path, max_halo_records: int = SPOOL_HALO_RECORDS) -> None:
     """Append every face's ``record`` to its tile's core file, and to the halo file of each tile
-    next to its cell (``core_T.bin``, ``halo_T.bin`` in ``directory``)."""
+    next to its cell (``core_T.bin``, ``halo_T.bin`` in ``directory``), at most ``max_halo_records``
+    halo records at a time (the files do not depend on it)."""
     occupied = np.zeros(len(grid.tile_of_cell), dtype=bool)
     occupied[cell_of_face] = True
     indptr, halo_tile = grid.halo_tiles(occupied)
@@ -156,13 +161,33 @@ def spool_tiles(grid: TileGrid, cell_of_face: np.ndarray, face_blocks: Iterable[
             records = np.empty(len(faces), dtype=record)
             records["id"], records["v"] = np.arange(start, start + len(faces)), faces
             _append(files, directory, "core", grid.tile_of_cell[cells], records)
-            n_halo = indptr[cells + 1] - indptr[cells]
-            face = np.repeat(np.arange(len(faces)), n_halo)
-            slot = np.arange(len(face)) - np.repeat(np.cumsum(n_halo) - n_halo, n_halo) + np.repeat(indptr[cells], n_halo)
-            _append(files, directory, "halo", halo_tile[slot], records[face])
+            for a, b in _slices(indptr[cells + 1] - indptr[cells], max_halo_records):
+                face, tile = _halo_entries(cells[a:b], indptr, halo_tile)
+                _append(files, directory, "halo", tile, records[a:b][face])
     finally:
         for handle in files.values():
             handle.close()
+
+
+def _slices(weights: np.ndarray, max_weight: int) -> Iterator[tuple[int, int]]:
+    """``(a, b)`` ranges of consecutive items whose ``weights`` sum to at most ``max_weight`` (or of
+    one item heavier than that)."""
+    total = np.cumsum(weights)
+    a = 0
+    while a < len(weights):
+        base = total[a - 1] if a else 0
+        b = max(int(np.searchsorted(total, base + max_weight, side="right")), a + 1)
+        yield a, b
+        a = b
+
+
+def _halo_entries(cells: np.ndarray, indptr: np.ndarray, halo_tile: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(face, tile)``: every face (index into ``cells``) repeated for each tile whose halo holds
+    its cell, from the CSR ``(indptr, halo_tile)`` of :meth:`TileGrid.halo_tiles`."""
+    n_halo = indptr[cells + 1] - indptr[cells]
+    face = np.repeat(np.arange(len(cells)), n_halo)
+    slot = np.arange(len(face)) - np.repeat(np.cumsum(n_halo) - n_halo - indptr[cells], n_halo)
+    return face, halo_tile[slot]
 
 
 def _append(files: dict, directory: Path, kind: str, tile: np.ndarray, records: np.ndarray) -> None:

@@ -21,7 +21,7 @@ from multinmf.graph import dual_graph
 from multinmf.labels import pieces_per_label
 from multinmf.metrics import rand_index_error
 from multinmf.outofcore import memory_floor, vertex_components
-from multinmf.tiles import TileGrid
+from multinmf.tiles import TileGrid, spool_record, spool_tiles
 
 FACES = 24_000
 
@@ -123,6 +123,29 @@ def test_tiles_hold_at_most_their_faces_and_halos_are_the_neighbouring_cells(see
         near = np.all(np.abs(ijk - ijk[cell]) <= layers, axis=1)
         expected = set(grid.tile_of_cell[near].tolist()) - {int(grid.tile_of_cell[cell])}
         assert set(halo[indptr[cell]:indptr[cell + 1]].tolist()) == expected
+
+
+@settings(max_examples=15, deadline=None)
+@given(st.integers(0, 2**31), st.integers(1, 50))
+def test_spooled_tiles_hold_their_core_and_halo_faces_in_order_whatever_the_slices(tmp_path_factory, seed,
+                                                                                  max_halo_records):
+    rng = np.random.default_rng(seed)
+    points = rng.random((600, 3)) * [3.0, 1.0, 0.5]
+    faces = rng.integers(0, 1000, (600, 3))
+    grid = TileGrid.covering(points.min(axis=0), points.max(axis=0), 0.2, 2)
+    cells = grid.cells_of(points)
+    grid = grid.split(np.bincount(cells, minlength=len(grid.tile_of_cell)), 80)
+    record = spool_record(1000, 600)
+    directory = tmp_path_factory.mktemp("spool")
+    spool_tiles(grid, cells, [(0, faces[:250]), (250, faces[250:])], record, directory, max_halo_records)
+    indptr, halo = grid.halo_tiles(np.bincount(cells, minlength=len(grid.tile_of_cell)) > 0)
+    for t in range(grid.n_tiles):
+        in_halo = [f for f in range(600) if t in halo[indptr[cells[f]]:indptr[cells[f] + 1]]]
+        for kind, expected in ("core", np.flatnonzero(grid.tile_of_cell[cells] == t)), ("halo", in_halo):
+            path = directory / f"{kind}_{t}.bin"
+            spooled = np.fromfile(path, dtype=record) if path.exists() else np.zeros(0, record)
+            np.testing.assert_array_equal(spooled["id"], expected)
+            np.testing.assert_array_equal(spooled["v"], faces[expected].reshape(-1, 3))
 
 
 def test_the_cli_segments_out_of_core_and_streams_its_outputs(hand_file, in_memory, tmp_path):
