@@ -26,7 +26,8 @@ Rows (``--rows``, default ``psb,psb42full,bunny1m,bunny4m,big10m``; ``--with-42m
   - ``big10m_ooc``: the 10.65M mesh, ``-k 8``, ``--max-memory 2GiB`` (out of core by itself)
     against in memory (``--max-memory 16GiB``);
   - ``big42m_workers``: the 42.6M mesh, ``-k 8``, ``--workers 2`` against ``--workers 1`` (each a
-    local Dask cluster refining the tiles; the tiles are sized per worker count, so they may differ).
+    local Dask cluster refining the tiles), both with the tiles 2 workers get by default
+    (:data:`SHARED_TILES`), so that the labels must be identical.
 
   Their report gives both sets' times, peaks and tile counts (``out_of_core.tiles`` of the JSON),
   the ratio of the second set's wall and ``refine`` seconds to the first's, and the Rand index of
@@ -136,6 +137,9 @@ BIG3 = "make_big.py 3 (bunny + horse, subdivided 3 times)"
 #: The second option set of the out-of-core rows: in memory, within a budget the mesh fits.
 AGAINST_IN_MEMORY = {"compare_options": ("--max-memory", "16GiB"), "label": "out of core",
                      "compare_label": "in memory"}
+#: Tiles of the workers row, within the 4.61M faces the default budget gives each of 2 workers on
+#: the 42.6M mesh, for both worker counts: the same tiles, so the same labels.
+SHARED_TILES = ("--tile-faces", "4500000")
 ROWS = {row.name: row for row in (
     Row("psb", "shared PSB models", None),
     Row("psb42full", "PSB 42 decimated to 5,000 faces", 6, ("--resolution", "full"), ("--resolution", "full")),
@@ -147,7 +151,7 @@ ROWS = {row.name: row for row in (
         ("--out-of-core", "--max-memory", "2GiB", "--tile-faces", "400000"), **AGAINST_IN_MEMORY),
     Row("big10m_ooc", BIG3, 8, ("--max-memory", "2GiB"), **AGAINST_IN_MEMORY),
     Row("big42m_2gib", BIG4, 8, ("--max-memory", "2GiB"), with_baseline=False),
-    Row("big42m_workers", BIG4, 8, ("--workers", "2"), compare_options=("--workers", "1"),
+    Row("big42m_workers", BIG4, 8, ("--workers", "2", *SHARED_TILES), compare_options=("--workers", "1", *SHARED_TILES),
         label="2 workers", compare_label="1 worker"),
 )}
 
@@ -459,17 +463,21 @@ def targets(rows: dict[str, dict[str, Summary]], results: list[dict]) -> list[li
                 measured(second), "PASS" if ok else "FAIL"]
 
     def refine_speedup_check(name: str, text: str, minimum: float) -> list[str]:
-        """The second option set's ``refine`` seconds over the row options' at least ``minimum``."""
+        """The second option set's ``refine`` seconds over the row options' at least ``minimum``,
+        with the same labels."""
         first, second = rows[name]["new"], rows[name]["compare"]
         refine, whole = (stage_ratio(first, second, stage) for stage in ("refine", "wall"))
+        same = [r["identical"] for r in results if r["row"] == name]
+        identical = bool(same) and all(same)
 
         def seconds(summary: Summary) -> str:
             if summary.wall is None:
                 return cell(summary, "wall")
             return f"refine {stage_cell(summary, 'refine')} s, whole run {measured(summary)}"
 
-        return [text, f"{seconds(first)}; ratio refine {common.fmt(refine, 2)}, whole run {common.fmt(whole, 2)}",
-                seconds(second), "PASS" if refine is not None and refine >= minimum else "FAIL"]
+        return [text, f"{seconds(first)}; ratio refine {common.fmt(refine, 2)}, whole run {common.fmt(whole, 2)}, "
+                      + ("labels identical" if identical else "labels differ"),
+                seconds(second), "PASS" if refine is not None and refine >= minimum and identical else "FAIL"]
 
     table = [check("psb", "PSB models: median of the per-model medians <= 2.0 s", 2.0)]
     full = check("psb42full", "PSB 42 at 5,000 faces, `--resolution full -k 6`: <= 5 s, labels identical", 5.0)
@@ -504,7 +512,7 @@ def targets(rows: dict[str, dict[str, Summary]], results: list[dict]) -> list[li
                                      None, 2 * GIB * BUDGET_SLACK),
         "big42m_workers": lambda: refine_speedup_check(
             "big42m_workers", "42.6M faces, `--workers 2` against `--workers 1`: refine seconds "
-                              "1 worker / 2 workers >= 1.6", 1.6),
+                              "1 worker / 2 workers >= 1.6, labels identical", 1.6),
     }
     table += [make() for name, make in optional.items() if name in rows]
     return table
