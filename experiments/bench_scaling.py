@@ -138,10 +138,10 @@ BIG3 = "make_big.py 3 (bunny + horse, subdivided 3 times)"
 AGAINST_IN_MEMORY = {"compare_options": ("--max-memory", "16GiB"), "label": "out of core",
                      "compare_label": "in memory"}
 #: Tiles of the workers row for both worker counts, so the same labels: about those of the default
-#: run in one process (7.56M faces with their halos), within a budget that holds two at once.
-#: (At the default budget 2 workers get tiles of 3.34M faces, mostly halo: the 4.14M-face tiles
-#: of a 2 GiB budget held 9.5 times the mesh's faces.)
-SHARED_TILES = ("--max-memory", "8GiB", "--tile-faces", "7500000")
+#: run in one process (10.45M faces with their halos), within a budget that holds two at once.
+#: (At the default budget 2 workers get tiles of 4.61M faces; the 4.14M-face tiles of a 2 GiB
+#: budget hold 9.5 times the mesh's faces with their halos.)
+SHARED_TILES = ("--max-memory", "8GiB", "--tile-faces", "10400000")
 ROWS = {row.name: row for row in (
     Row("psb", "shared PSB models", None),
     Row("psb42full", "PSB 42 decimated to 5,000 faces", 6, ("--resolution", "full"), ("--resolution", "full")),

@@ -56,12 +56,13 @@ HALO_MARGIN = 0.5
 #: A halo is one layer of cells as wide as itself, or, where a cell with its halo would hold more
 #: faces than a tile may, up to this many layers of narrower cells.
 MAX_HALO_LAYERS = 4
-#: Peak memory of :func:`multinmf.tiles.refine_tile` per face of a tile, core and halo (k = 8: the
-#: three largest tiles of the 10.65M-face mesh, 2.8M to 3.0M faces each, 250 to 313 bytes; the
-#: 119 tiles of the 42.6M-face mesh at a 2 GiB budget, mostly halo, RSS sampled every 0.2 s: median
-#: 308, at most 411; the run's peak, 2422 MiB, is the main process's 609 MiB and 467 bytes a face
-#: of its largest tile) ...
-TILE_BYTES_PER_FACE = 470
+#: Peak memory of :func:`multinmf.tiles.refine_tile` per face of a tile, core and halo (measured
+#: on the three largest tiles of the 10.65M-face mesh, 2.8M to 3.0M faces each, k = 8: 250 to 313
+#: bytes). Tiles that are mostly halo take more: at a 2 GiB budget the 42.6M-face mesh peaked at
+#: 2422 MiB, 609 of them the main process's and 467 bytes a face of its largest tile, 7 % over the
+#: budget with its slack; but 470 here made the default run's tiles so small that it took 628 s
+#: instead of 378 ...
+TILE_BYTES_PER_FACE = 340
 #: ... what the main process holds per vertex all along (float32 coordinates, weld map and
 #: component; float64 files take 12 more) ...
 MAIN_BYTES_PER_VERTEX = 20
