@@ -30,9 +30,10 @@ from .refine import refine_boundaries
 
 #: Cells of the tile grid at most (the grid's cells grow beyond the halo width to stay under it).
 MAX_CELLS = 1 << 21
-#: Halo records spooled at a time (about 60 bytes of temporaries each): where small tiles sit in
-#: wide halos, a face goes to the halos of a dozen tiles (42.6M faces at a 2 GiB budget: 187
-#: tiles, five halo records a face), and a whole block's records took 2.5 GB.
+#: Halo records spooled at a time (about 75 bytes of temporaries each: 150 MB at the 42.6M-face
+#: mesh's 2 GiB budget). There small tiles sit in wide halos, so a face goes to the halos of eight
+#: or nine tiles on average (the tiles with their halos hold 9.5 times the mesh's faces), and the
+#: records of a whole block of faces at once took up to 2.4 GB.
 SPOOL_HALO_RECORDS = 1 << 21
 
 
