@@ -469,8 +469,7 @@ def targets(rows: dict[str, dict[str, Summary]], results: list[dict]) -> list[li
         with the same labels."""
         first, second = rows[name]["new"], rows[name]["compare"]
         refine, whole = (stage_ratio(first, second, stage) for stage in ("refine", "wall"))
-        same = [r["identical"] for r in results if r["row"] == name]
-        identical = bool(same) and all(same)
+        identical = labels_identical(name)
 
         def seconds(summary: Summary) -> str:
             if summary.wall is None:
@@ -478,15 +477,23 @@ def targets(rows: dict[str, dict[str, Summary]], results: list[dict]) -> list[li
             return f"refine {stage_cell(summary, 'refine')} s, whole run {measured(summary)}"
 
         return [text, f"{seconds(first)}; ratio refine {common.fmt(refine, 2)}, whole run {common.fmt(whole, 2)}, "
-                      + ("labels identical" if identical else "labels differ"),
+                      + identical_text(identical),
                 seconds(second), "PASS" if refine is not None and refine >= minimum and identical else "FAIL"]
+
+    def labels_identical(name: str) -> bool | None:
+        """Whether the row's two versions wrote the same labels in every case (None: not compared)."""
+        same = [r["identical"] for r in results if r["row"] == name]
+        return None if not same or None in same else all(same)
+
+    def identical_text(identical: bool | None) -> str:
+        return {True: "identical", False: "labels differ", None: "not compared"}[identical]
 
     table = [check("psb", "PSB models: median of the per-model medians <= 2.0 s", 2.0)]
     full = check("psb42full", "PSB 42 at 5,000 faces, `--resolution full -k 6`: <= 5 s, labels identical", 5.0)
-    same = [r["identical"] for r in results if r["row"] == "psb42full"]
     if full[3] != "not run":
-        full[1] += ", identical" if same and same[0] else ", labels differ" if same and same[0] is False else ", not compared"
-        full[3] = "PASS" if full[3] == "PASS" and same and same[0] else "FAIL"
+        same = labels_identical("psb42full")
+        full[1] += ", " + identical_text(same)
+        full[3] = "PASS" if full[3] == "PASS" and same else "FAIL"
     table.append(full)
     table.append(check("bunny1m", "1.1M faces: <= 6 s, peak <= 1 GiB", 6.0, GIB))
     table.append(check("big10m", "10.65M faces with the default options: <= 60 s, peak <= 4 GiB", 60.0, 4 * GIB))

@@ -251,6 +251,18 @@ def blocks(n: int) -> Iterator[slice]:
     return (slice(start, min(start + BLOCK_FACES, n)) for start in range(0, n, BLOCK_FACES))
 
 
+def weighted_blocks(weights: np.ndarray, max_weight: int) -> Iterator[slice]:
+    """Slices of consecutive items whose ``weights`` sum to at most ``max_weight`` (or of one item
+    heavier than that): blocks sized by what their items expand to, not by their count."""
+    ends = np.cumsum(weights)
+    start = 0
+    while start < len(ends):
+        offset = ends[start - 1] if start else 0
+        stop = max(int(np.searchsorted(ends, offset + max_weight, side="right")), start + 1)
+        yield slice(start, stop)
+        start = stop
+
+
 #: Odd 64-bit multipliers of :func:`row_hashes`.
 _HASH_MULTIPLIERS = (np.uint64(0x9E3779B97F4A7C15), np.uint64(0xBF58476D1CE4E5B9), np.uint64(0x94D049BB133111EB))
 

@@ -18,7 +18,7 @@ import numpy as np
 from .colors import colors_of
 from .errors import MultinmfError, ParameterError
 from .fileio import atomic_open
-from .mesh import Mesh
+from .mesh import Mesh, weighted_blocks
 from .validation import check_integer
 
 #: Background of every picture (RGB).
@@ -473,17 +473,12 @@ def _candidates(box_width: np.ndarray, counts: np.ndarray) -> Iterator[tuple[np.
     """Every pixel of every triangle's bounding box, in chunks of about ``_CHUNK_PIXELS``:
     (triangle, column and row within the box as float32), each (N,)."""
     drawn = np.flatnonzero(counts)
-    ends = np.cumsum(counts[drawn])
-    start = 0
-    while start < len(drawn):
-        offset = ends[start - 1] if start else 0
-        stop = max(int(np.searchsorted(ends, offset + _CHUNK_PIXELS, side="right")), start + 1)
-        n = counts[drawn[start:stop]]
-        tri = np.repeat(drawn[start:stop], n)
+    for block in weighted_blocks(counts[drawn], _CHUNK_PIXELS):
+        n = counts[drawn[block]]
+        tri = np.repeat(drawn[block], n)
         local = np.arange(len(tri)) - np.repeat(np.cumsum(n) - n, n)
         row, column = np.divmod(local, box_width[tri])
         yield tri, column.astype(np.float32), row.astype(np.float32)
-        start = stop
 
 
 def _with_caption(image: np.ndarray, text: str) -> np.ndarray:

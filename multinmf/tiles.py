@@ -22,7 +22,7 @@ import numpy as np
 
 from .graph import dual_graph, shared_edge_lengths
 from .labels import crease_patches, distance_from_creases
-from .mesh import Mesh
+from .mesh import Mesh, weighted_blocks
 from .multires import ProxyLocator
 from .params import Params
 from .progress import bar
@@ -162,30 +162,19 @@ def spool_tiles(grid: TileGrid, cell_of_face: np.ndarray, face_blocks: Iterable[
             records = np.empty(len(faces), dtype=record)
             records["id"], records["v"] = np.arange(start, start + len(faces)), faces
             _append(files, directory, "core", grid.tile_of_cell[cells], records)
-            for a, b in _slices(indptr[cells + 1] - indptr[cells], max_halo_records):
-                face, tile = _halo_entries(cells[a:b], indptr, halo_tile)
-                _append(files, directory, "halo", tile, records[a:b][face])
+            n_halo = indptr[cells + 1] - indptr[cells]
+            for block in weighted_blocks(n_halo, max_halo_records):
+                face, tile = _halo_entries(cells[block], n_halo[block], indptr, halo_tile)
+                _append(files, directory, "halo", tile, records[block][face])
     finally:
         for handle in files.values():
             handle.close()
 
 
-def _slices(weights: np.ndarray, max_weight: int) -> Iterator[tuple[int, int]]:
-    """``(a, b)`` ranges of consecutive items whose ``weights`` sum to at most ``max_weight`` (or of
-    one item heavier than that)."""
-    total = np.cumsum(weights)
-    a = 0
-    while a < len(weights):
-        base = total[a - 1] if a else 0
-        b = max(int(np.searchsorted(total, base + max_weight, side="right")), a + 1)
-        yield a, b
-        a = b
-
-
-def _halo_entries(cells: np.ndarray, indptr: np.ndarray, halo_tile: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """``(face, tile)``: every face (index into ``cells``) repeated for each tile whose halo holds
-    its cell, from the CSR ``(indptr, halo_tile)`` of :meth:`TileGrid.halo_tiles`."""
-    n_halo = indptr[cells + 1] - indptr[cells]
+def _halo_entries(cells: np.ndarray, n_halo: np.ndarray, indptr: np.ndarray,
+                  halo_tile: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(face, tile)``: every face (index into ``cells``) repeated for each of the ``n_halo`` tiles
+    whose halo holds its cell, from the CSR ``(indptr, halo_tile)`` of :meth:`TileGrid.halo_tiles`."""
     face = np.repeat(np.arange(len(cells)), n_halo)
     slot = np.arange(len(face)) - np.repeat(np.cumsum(n_halo) - n_halo - indptr[cells], n_halo)
     return face, halo_tile[slot]

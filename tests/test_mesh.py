@@ -5,10 +5,11 @@ import struct
 import numpy as np
 import pytest
 import trimesh
+from hypothesis import given, settings, strategies as st
 
 from multinmf.errors import MeshError
 from multinmf.formats import as_mesh, load_mesh
-from multinmf.mesh import from_arrays
+from multinmf.mesh import from_arrays, weighted_blocks
 
 from conftest import grid, shared_file, tetrahedron
 
@@ -162,3 +163,15 @@ def test_directory_is_refused(tmp_path):
 def test_bad_arrays_are_refused(V, F, message):
     with pytest.raises(MeshError, match=message):
         from_arrays(V, F)
+
+
+@settings(max_examples=50, deadline=None)
+@given(st.lists(st.integers(0, 30), max_size=60), st.integers(1, 40))
+def test_weighted_blocks_cover_the_items_in_order_within_the_weight(weights, max_weight):
+    weights = np.array(weights, dtype=np.int64)
+    found = list(weighted_blocks(weights, max_weight))
+    assert [i for block in found for i in range(len(weights))[block]] == list(range(len(weights)))
+    for block in found:
+        assert weights[block].sum() <= max_weight or block.stop - block.start == 1
+    for block, after in zip(found, found[1:]):  # each block as long as the weight allows
+        assert weights[block.start:after.start + 1].sum() > max_weight
