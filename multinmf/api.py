@@ -35,7 +35,7 @@ from .graph import dual_graph
 from .hierarchy import Hierarchy, nest
 from .labels import argmax_labels, finalize_labels
 from .multires import build_proxy, proxy_problems, segment_with_proxy
-from .outofcore import build_tiles, factorize, prepare, segment_tiles
+from .outofcore import FileMesh, build_tiles, factorize, prepare, segment_tiles, spilled
 from .params import PREPARE, keyword_parameters, make_params, numpydoc_parameters, specs
 from .progress import Timer
 from .result import Segmentation, make_segmentation, nested_segmentation
@@ -331,7 +331,11 @@ class OutOfCoreSolver:
         self.params = make_params(params)
         self.tile_dir, self.map_tiles = tile_dir, map_tiles
         self.run = prepare(path, self.params, parse_bytes(self.params.max_memory), workers, tile_faces)
-        self.mesh = self.run.mesh
+
+    @property
+    def mesh(self) -> FileMesh:
+        """The mesh (its vertices in memory, or memory-mapped while the tiles are refined)."""
+        return self.run.mesh
 
     def check_k(self, n_segments: Any) -> int | str:
         """Validate a number of segments against the mesh and its proxy; ``"auto"`` passes."""
@@ -350,9 +354,10 @@ class OutOfCoreSolver:
             start = time.perf_counter()
             tiles = build_tiles(self.run, self.params, Path(directory))
             seconds = time.perf_counter() - start
-            for k in ks:
-                yield segment_tiles(self.run, factorize(self.run, k, self.params), tiles, self.params,
-                                    self.map_tiles, seconds)
+            with spilled(self.run, Path(directory)):
+                for k in ks:
+                    yield segment_tiles(self.run, factorize(self.run, k, self.params), tiles, self.params,
+                                        self.map_tiles, seconds)
 
 
 with_pipeline_keywords(OutOfCoreSolver.__init__)

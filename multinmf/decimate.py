@@ -387,7 +387,7 @@ def _merge_cells(vertices: np.ndarray, face_blocks: FaceBlocks, n_total: int,
     vertex_part = np.zeros(len(vertices), dtype=np.int32 if len(vertices) < 2**31 else np.int64)
     sample, seen, top_part = [], 0, 0
     for faces, part in face_blocks():
-        sample.append(faces[(stride - seen) % stride::stride])
+        sample.append(faces[(stride - seen) % stride::stride].copy())  # a view would keep the whole block
         seen += len(faces)
         vertex_part[faces] = part[:, None]
         top_part = max(top_part, int(part.max(initial=0)))

@@ -275,8 +275,10 @@ def lowest_index_at_position(vertices: np.ndarray) -> np.ndarray | None:
     without duplicates costs one sort of n integers instead of a lexicographic sort of n rows.
     """
     n = len(vertices)
-    bits = (np.asarray(vertices, dtype=np.float64) + 0.0).view(np.uint64)  # -0.0 + 0.0 is 0.0: equal bits
-    key = row_hashes([bits[:, 0], bits[:, 1], bits[:, 2]])
+    key = np.empty(n, dtype=np.int64)
+    for block in blocks(n):  # no (n, 3) float64 copy
+        bits = (np.asarray(vertices[block], dtype=np.float64) + 0.0).view(np.uint64)  # -0.0 + 0.0 is 0.0
+        key[block] = row_hashes([bits[:, 0], bits[:, 1], bits[:, 2]])
     ordered = np.sort(key)
     repeated = ordered[1:][ordered[1:] == ordered[:-1]]
     if len(repeated) == 0:

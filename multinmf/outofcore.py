@@ -19,14 +19,15 @@ The passes:
    do in memory;
 7. **outputs**: written by streaming (:func:`multinmf.outputs.write_streamed_outputs`).
 
-The main process holds about :data:`MAIN_BYTES_PER_VERTEX` bytes per vertex, and
-:data:`STITCH_BYTES_PER_FACE` per face once the tiles are refined; a tile's refinement takes about
-:data:`TILE_BYTES_PER_FACE` per face of the tile, halo included, and the tiles are sized for the rest
-of the budget.
+The main process takes up to :data:`PASS_BYTES_PER_VERTEX` bytes per vertex in passes 1 to 4,
+and :data:`STITCH_BYTES_PER_FACE` per face in pass 6; a tile's refinement takes about
+:data:`TILE_BYTES_PER_FACE` per face of the tile, halo included, and the tiles are sized for the
+budget less the main process's fixed part (its per-vertex arrays are spilled to files meanwhile).
 """
 
 from __future__ import annotations
 
+from contextlib import contextmanager
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Callable, Iterator
@@ -56,16 +57,16 @@ HALO_MARGIN = 0.5
 #: A halo is one layer of cells as wide as itself, or, where a cell with its halo would hold more
 #: faces than a tile may, up to this many layers of narrower cells.
 MAX_HALO_LAYERS = 4
-#: Peak memory of :func:`multinmf.tiles.refine_tile` per face of a tile, core and halo (measured
-#: on the three largest tiles of the 10.65M-face mesh, 2.8M to 3.0M faces each, k = 8: 250 to 313
-#: bytes). Tiles that are mostly halo take more: at a 2 GiB budget the 42.6M-face mesh peaked at
-#: 2422 MiB, 609 of them the main process's and 467 bytes a face of its largest tile, 7 % over the
-#: budget with its slack; but 470 here made the default run's tiles so small that it took 628 s
-#: instead of 378 ...
-TILE_BYTES_PER_FACE = 340
-#: ... what the main process holds per vertex all along (float32 coordinates, weld map and
-#: component; float64 files take 12 more) ...
-MAIN_BYTES_PER_VERTEX = 20
+#: Peak memory of :func:`multinmf.tiles.refine_tile` per face of a tile, core and halo, k = 8:
+#: 289 to 364 bytes on six of the largest tiles of the 42.6M-face mesh at 2 GiB (4.0M to 4.1M
+#: faces, 0 to 21 % of them core), 250 to 313 on the three largest of the 10.65M-face mesh at
+#: 4 GiB (2.8M to 3.0M, mostly core); the rest is what a process keeps from tile to tile ...
+TILE_BYTES_PER_FACE = 380
+#: ... the main process's peak per vertex in the passes over the whole mesh (reading and welding,
+#: components, proxy, tiles: 36 bytes at the 42.6M-face mesh), where it holds 20 (float32
+#: coordinates, weld map and component; a float64 file whose values are not float32 holds 12 more;
+#: memory-mapped from files while the tiles are refined and stitched, :func:`spilled`) ...
+PASS_BYTES_PER_VERTEX = 40
 #: ... and per face once the tiles are refined (labels and piece ids, when stitching) ...
 STITCH_BYTES_PER_FACE = 12
 #: ... and besides: the interpreter, the libraries, the proxy and its dense matrices ...
@@ -77,29 +78,34 @@ MIN_TILE_FACES = 100_000
 
 
 def memory_floor(n_vertices: int, n_faces: int, n_workers: int = 1) -> int:
-    """Bytes below which a budget is refused for a mesh of these counts: the larger of the main
-    process while ``n_workers`` tiles of :data:`MIN_TILE_FACES` faces are refined and while the
-    tiles are stitched."""
-    refining = _resident(n_vertices, n_workers) + n_workers * TILE_BYTES_PER_FACE * MIN_TILE_FACES
-    return max(refining, _resident(n_vertices, 1) + STITCH_BYTES_PER_FACE * n_faces)
+    """Bytes below which a budget is refused for a mesh of these counts: the largest of the main
+    process in the passes over the mesh, while ``n_workers`` tiles of :data:`MIN_TILE_FACES` faces
+    are refined, and while the tiles are stitched."""
+    passes = FIXED_BYTES + PASS_BYTES_PER_VERTEX * n_vertices
+    refining = _refining(n_workers) + n_workers * TILE_BYTES_PER_FACE * MIN_TILE_FACES
+    return max(passes, refining, FIXED_BYTES + STITCH_BYTES_PER_FACE * n_faces)
 
 
 def tile_faces(budget: int, n_vertices: int, n_faces: int, n_workers: int = 1) -> int:
     """Faces per tile, halo included, that keep a run within ``budget`` bytes with ``n_workers``
-    tiles refined at once (the stitching's per-face arrays come after the tiles' are freed)."""
+    tiles refined at once (the main process's per-vertex arrays are spilled to files then)."""
     floor = memory_floor(n_vertices, n_faces, n_workers)
     if budget < floor:
         raise MemoryBudgetError(f"a {format_bytes(budget)} budget is below the {format_bytes(floor)} needed out "
                                 f"of core for {n_faces} faces and {n_vertices} vertices"
                                 + (f" with {n_workers} workers" if n_workers > 1 else ""))
-    return (budget - _resident(n_vertices, n_workers)) // (n_workers * TILE_BYTES_PER_FACE)
+    return (budget - _refining(n_workers)) // (n_workers * TILE_BYTES_PER_FACE)
 
 
-def _resident(n_vertices: int, n_workers: int) -> int:
-    """Bytes of a run besides its tiles and per-face arrays: the main process, and the workers'
-    when there are several."""
-    workers = n_workers * WORKER_BYTES if n_workers > 1 else 0
-    return FIXED_BYTES + MAIN_BYTES_PER_VERTEX * n_vertices + workers
+def tile_budget(n_tile_faces: int, n_workers: int = 1) -> int:
+    """The budget whose tiles (:func:`tile_faces`) hold ``n_tile_faces`` faces."""
+    return _refining(n_workers) + n_workers * TILE_BYTES_PER_FACE * n_tile_faces
+
+
+def _refining(n_workers: int) -> int:
+    """Bytes of a run besides its tiles while they are refined: the main process, and the
+    workers' when there are several."""
+    return FIXED_BYTES + (n_workers * WORKER_BYTES if n_workers > 1 else 0)
 
 
 @dataclass(frozen=True, eq=False)
@@ -118,10 +124,10 @@ class FileMesh:
         vertices = source.read_vertices()
         exponent = scale_exponent(vertices)
         if exponent:
-            vertices = np.ldexp(vertices, exponent)
+            np.ldexp(vertices, exponent, out=vertices)
         single = vertices.astype(np.float32)
-        if np.array_equal(single, vertices):  # a float32 file: half the memory, the same values
-            vertices = single
+        if all(np.array_equal(single[b], vertices[b]) for b in blocks(len(vertices))):  # no float64 copy
+            vertices = single  # a float32 file: half the memory, the same values
         del single
         weld = lowest_index_at_position(vertices)
         if weld is not None and len(vertices) < 2**31:
@@ -196,17 +202,18 @@ class OutOfCoreRun:
     box: tuple[np.ndarray, np.ndarray]
     problems: list
     max_tile_faces: int
+    n_workers: int
+    requested_tile_faces: int | None
     timer: Timer
 
 
 def prepare(path: str | Path, params: Params, budget: int, n_workers: int = 1,
             max_tile_faces: int | None = None) -> OutOfCoreRun:
     """Passes 1 to 3 (see the module's docstring): the mesh's vertices and components, the proxy and
-    its problems; tiles will hold at most ``max_tile_faces`` faces (default :func:`tile_faces`)."""
+    its problems; tiles will hold at most ``max_tile_faces`` faces (at most :func:`tile_faces`)."""
     timer = Timer()
     source = BinaryPly.open(path)
     max_tile = tile_faces(budget, source.n_vertices, source.n_faces, n_workers)  # before reading the mesh
-    max_tile = min(max_tile, max_tile_faces or max_tile)
     with timer.stage("load"):
         mesh = FileMesh.read(source)
     with timer.stage("components"):
@@ -222,7 +229,7 @@ def prepare(path: str | Path, params: Params, budget: int, n_workers: int = 1,
     with timer.stage("proxy_affinity"):
         problems = proxy_problems(proxy, params)
     return OutOfCoreRun(mesh, component, locator, proxy, mean_edge_length(proxy), float(area.sum()), (low, high),
-                        problems, max_tile, timer)
+                        problems, max_tile, n_workers, max_tile_faces, timer)
 
 
 @dataclass(frozen=True, eq=False)
@@ -236,6 +243,31 @@ class ProxySegmentation:
     timer: Timer
 
 
+@contextmanager
+def spilled(run: OutOfCoreRun, directory: Path) -> Iterator[None]:
+    """Within the block, the run's per-vertex arrays (vertices, weld map, components) are
+    memory-mapped from files in ``directory`` instead of held: the refinement and the stitching
+    do not read them, so their pages are not resident then (406 MiB at the 42.6M-face mesh),
+    and the outputs read the vertices back from the file. They are read into memory again after it."""
+    held = {"vertices": run.mesh.vertices, "weld": run.mesh.weld, "component": run.component}
+    paths = {name: directory / f"{name}.npy" for name, values in held.items() if values is not None}
+    for name, path in paths.items():
+        np.save(path, held[name])
+    del held
+    _replace_per_vertex(run, {name: np.load(path, mmap_mode="r") for name, path in paths.items()})
+    try:
+        yield
+    finally:
+        _replace_per_vertex(run, {})  # the maps closed first: their pages and the copies are not resident together
+        _replace_per_vertex(run, {name: np.load(path) for name, path in paths.items()})
+
+
+def _replace_per_vertex(run: OutOfCoreRun, arrays: dict[str, np.ndarray]) -> None:
+    """Give ``run`` these ``vertices``, ``weld`` and ``component`` arrays (None when missing)."""
+    run.mesh = replace(run.mesh, vertices=arrays.get("vertices"), weld=arrays.get("weld"))
+    run.component = arrays.get("component")
+
+
 def factorize(run: OutOfCoreRun, k: int | str, params: Params) -> ProxySegmentation:
     """Choose k (``"auto"``) and factorise the proxy, as in memory."""
     timer = Timer()
@@ -246,15 +278,21 @@ def factorize(run: OutOfCoreRun, k: int | str, params: Params) -> ProxySegmentat
 def build_tiles(run: OutOfCoreRun, params: Params, directory: Path) -> list[Path]:
     """Pass 4: the tile inputs in ``directory`` (which every worker must see)."""
     mesh = run.mesh
+    limit = min(run.max_tile_faces, run.requested_tile_faces or run.max_tile_faces)
     for layers in range(1, MAX_HALO_LAYERS + 1):
         grid = TileGrid.covering(*run.box, (params.band_width + HALO_MARGIN) * run.edge_length, layers)
         cell_of_face = np.empty(mesh.n_faces, dtype=np.int32 if len(grid.tile_of_cell) < 2**31 else np.int64)
         for start, faces in mesh.blocks():
             cell_of_face[start:start + len(faces)] = grid.cells_of(block_geometry(mesh.vertices, faces)[1])
         counts = np.bincount(cell_of_face, minlength=len(grid.tile_of_cell))
-        if grid.largest_cell_with_halo(counts) <= run.max_tile_faces:
+        largest = grid.largest_cell_with_halo(counts)
+        if largest <= limit:
             break
-    grid = grid.split(counts, run.max_tile_faces)
+    if largest > run.max_tile_faces:  # a tile holds at least a cell and its halo, whatever the budget allows
+        raise MemoryBudgetError(f"the densest part of the mesh needs tiles of {largest} faces with their halos, "
+                                f"more than the budget's {run.max_tile_faces}: it needs at least "
+                                f"{format_bytes(tile_budget(largest, run.n_workers))}")
+    grid = grid.split(counts, limit)
     record = spool_record(len(mesh.vertices), mesh.n_faces)
     spool_tiles(grid, cell_of_face, _progress(mesh, "tiles", params), record, directory)
     del cell_of_face

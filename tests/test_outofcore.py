@@ -11,7 +11,7 @@ import scipy.sparse as sp
 from hypothesis import given, settings, strategies as st
 from scipy.sparse.csgraph import connected_components
 
-from multinmf import OutOfCoreSolver, datasets, segment
+from multinmf import OutOfCoreSolver, datasets, outofcore, segment
 from multinmf.cli import main
 from multinmf.errors import MemoryBudgetError
 from multinmf.formats import load_mesh
@@ -57,6 +57,31 @@ def test_many_tiles_agree_with_the_mesh_in_memory(hand_file, in_memory):
     assert result.info["out_of_core"]["tiles"] >= 8
     assert result.n_regions == in_memory.n_regions
     assert 1 - rand_index_error(result.labels, in_memory.labels) >= 0.99
+
+
+def test_the_per_vertex_arrays_are_on_disk_while_the_tiles_are_refined_and_back_after(hand_file, tmp_path):
+    _, shape = hand_file
+    faces = shape.faces.copy()
+    faces[::2] += len(shape.vertices)  # every other face on a copy of the vertices: a weld map
+    path = tmp_path / "split.ply"
+    write_ply(path, np.r_[shape.vertices, shape.vertices], faces)
+    seen = []
+
+    def map_tiles(function, paths):
+        run = solver.run
+        seen.append([isinstance(a, np.memmap) for a in (run.mesh.vertices, run.mesh.weld, run.component)])
+        return map(function, paths)
+
+    solver = OutOfCoreSolver(path, map_tiles=map_tiles)
+    held = [solver.mesh.vertices.copy(), solver.mesh.weld.copy(), solver.run.component.copy()]
+    results = list(solver.segments([shape.n_parts, shape.n_parts]))
+    assert seen == [[True, True, True]] * 2
+    for before, after in zip(held, (solver.mesh.vertices, solver.mesh.weld, solver.run.component)):
+        assert not isinstance(after, np.memmap)
+        np.testing.assert_array_equal(after, before)
+    expected = segment(load_mesh(path), None, shape.n_parts).labels
+    for result in results:
+        np.testing.assert_array_equal(result.labels, expected)
 
 
 def test_stitched_regions_are_connected_and_numbered_by_area(hand_file):
@@ -169,6 +194,21 @@ def test_the_cli_refuses_what_out_of_core_cannot_write(hand_file, tmp_path, caps
     assert code == 2
     assert "--png: not available out of core" in capsys.readouterr().err
     assert list(tmp_path.iterdir()) == []
+
+
+def test_a_budget_too_small_for_the_densest_cell_and_its_halo_is_refused(hand_file, tmp_path, capsys,
+                                                                          monkeypatch):
+    path, _ = hand_file
+    monkeypatch.setattr(outofcore, "MIN_TILE_FACES", 1000)  # the hand's densest cell holds 2222 with its halo
+    out = tmp_path / "out"
+    out.mkdir()
+    code = main(["segment", str(path), "-k", "4", "-o", str(out / "o.ply"), "--out-of-core", "--max-memory",
+                 str(outofcore.tile_budget(1500)), "--tile-dir", str(tmp_path), "--quiet"])
+    assert code == 2
+    error = capsys.readouterr().err.strip()
+    assert len(error.splitlines()) == 1 and "densest part of the mesh needs tiles of 2222 faces" in error
+    assert list(out.iterdir()) == [] and sorted(p.name for p in tmp_path.iterdir()) == ["out"]
+    assert len(OutOfCoreSolver(path, max_memory=outofcore.tile_budget(2222)).segment(4).labels) == FACES
 
 
 def test_the_cli_needs_binary_ply_out_of_core(tmp_path, capsys):

@@ -69,7 +69,9 @@ def write_ply_stream(path: str | os.PathLike, vertices: np.ndarray, n_faces: int
     MultinmfError
         The file cannot be written.
     """
-    vertices = np.asarray(vertices, dtype=np.float64)
+    vertices = np.asarray(vertices)
+    if not np.issubdtype(vertices.dtype, np.floating):
+        vertices = vertices.astype(np.float64)  # float32 stays as it is: no float64 copy of a large mesh
     header, coordinate, record = _ply_layout(vertices, n_faces, True, True)
     written = 0
     with atomic_open(path, "wb") as handle:

@@ -16,7 +16,7 @@ import numpy as np
 
 from ..colors import colors_of
 from ..errors import ParameterError
-from ..mesh import Mesh
+from ..mesh import Mesh, blocks
 
 #: The words every file written by multinmf carries near its start (a comment, title or generator).
 MARKER = "written by multinmf"
@@ -67,10 +67,15 @@ def segment_name(label: int, width: int) -> str:
 
 
 def fits_float32(values: np.ndarray) -> bool:
-    """Whether every value is 0 or of a magnitude float32 holds as a normal number."""
-    magnitude = np.abs(values[values != 0])
+    """Whether every value is 0 or of a magnitude float32 holds as a normal number (checked a
+    block of rows at a time: no copy of the array)."""
     info = np.finfo(np.float32)
-    return not len(magnitude) or bool(magnitude.max() <= info.max and magnitude.min() >= info.tiny)
+    for block in blocks(len(values)):
+        magnitude = np.abs(values[block])
+        magnitude = magnitude[magnitude != 0]
+        if len(magnitude) and not (magnitude.max() <= info.max and magnitude.min() >= info.tiny):
+            return False
+    return True
 
 
 def begins_with(path: str | os.PathLike, prefix: bytes) -> bool:
