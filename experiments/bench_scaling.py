@@ -27,7 +27,7 @@ Rows (``--rows``, default ``psb,psb42full,bunny1m,bunny4m,big10m``; ``--with-42m
     against in memory (``--max-memory 16GiB``);
   - ``big42m_workers``: the 42.6M mesh, ``-k 8``, ``--workers 2`` against ``--workers 1`` (each a
     local Dask cluster refining the tiles), both with the same tiles (:data:`SHARED_TILES`: about
-    the default run's, in an 8 GiB budget), so that the labels must be identical.
+    the default run's, in a 9 GiB budget), so that the labels must be identical.
 
   Their report gives both sets' times, peaks and tile counts (``out_of_core.tiles`` of the JSON),
   the ratio of the second set's wall and ``refine`` seconds to the first's, and the Rand index of
@@ -138,10 +138,9 @@ BIG3 = "make_big.py 3 (bunny + horse, subdivided 3 times)"
 AGAINST_IN_MEMORY = {"compare_options": ("--max-memory", "16GiB"), "label": "out of core",
                      "compare_label": "in memory"}
 #: Tiles of the workers row for both worker counts, so the same labels: about those of the default
-#: run in one process (10.45M faces with their halos), within a budget that holds two at once.
-#: (At the default budget 2 workers get tiles of 4.61M faces; the 4.14M-face tiles of a 2 GiB
-#: budget hold 9.5 times the mesh's faces with their halos.)
-SHARED_TILES = ("--max-memory", "8GiB", "--tile-faces", "10400000")
+#: run in one process (10.47M faces with their halos), within a budget that holds two at once
+#: (9 GiB: 11.7M each). (At the default budget 2 workers get tiles of 4.69M faces, mostly halo.)
+SHARED_TILES = ("--max-memory", "9GiB", "--tile-faces", "10400000")
 ROWS = {row.name: row for row in (
     Row("psb", "shared PSB models", None),
     Row("psb42full", "PSB 42 decimated to 5,000 faces", 6, ("--resolution", "full"), ("--resolution", "full")),

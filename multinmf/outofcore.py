@@ -279,9 +279,9 @@ def build_tiles(run: OutOfCoreRun, params: Params, directory: Path) -> list[Path
     """Pass 4: the tile inputs in ``directory`` (which every worker must see)."""
     mesh = run.mesh
     limit = min(run.max_tile_faces, run.requested_tile_faces or run.max_tile_faces)
+    cell_of_face = np.empty(mesh.n_faces, dtype=np.int32)  # a grid has at most tiles.MAX_CELLS cells
     for layers in range(1, MAX_HALO_LAYERS + 1):
         grid = TileGrid.covering(*run.box, (params.band_width + HALO_MARGIN) * run.edge_length, layers)
-        cell_of_face = np.empty(mesh.n_faces, dtype=np.int32 if len(grid.tile_of_cell) < 2**31 else np.int64)
         for start, faces in mesh.blocks():
             cell_of_face[start:start + len(faces)] = grid.cells_of(block_geometry(mesh.vertices, faces)[1])
         counts = np.bincount(cell_of_face, minlength=len(grid.tile_of_cell))
