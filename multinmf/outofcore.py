@@ -62,10 +62,11 @@ MAX_HALO_LAYERS = 4
 #: faces, 0 to 21 % of them core), 250 to 313 on the three largest of the 10.65M-face mesh at
 #: 4 GiB (2.8M to 3.0M, mostly core); the rest is what a process keeps from tile to tile ...
 TILE_BYTES_PER_FACE = 380
-#: ... the main process's peak per vertex in the passes over the whole mesh (reading and welding,
-#: components, proxy, tiles: 36 bytes at the 42.6M-face mesh), where it holds 20 (float32
-#: coordinates, weld map and component; a float64 file whose values are not float32 holds 12 more;
-#: memory-mapped from files while the tiles are refined and stitched, :func:`spilled`) ...
+#: ... the main process's peak per vertex in the passes over the whole mesh: 38 bytes over the
+#: interpreter at the 42.6M-face mesh in reading, welding, components and proxy; in the tile pass
+#: it holds 20 (float32 coordinates, weld map and component; a float64 file whose values are not
+#: float32 holds 12 more; memory-mapped from files while the tiles are refined and stitched,
+#: :func:`spilled`) and 4 a face, and writes the tiles' inputs (about 100 bytes a tile face) ...
 PASS_BYTES_PER_VERTEX = 40
 #: ... and per face once the tiles are refined (labels and piece ids, when stitching) ...
 STITCH_BYTES_PER_FACE = 12
@@ -191,7 +192,8 @@ def _components(n: int, a: np.ndarray, b: np.ndarray) -> tuple[int, np.ndarray]:
 @dataclass
 class OutOfCoreRun:
     """The k-independent work of an out-of-core run: the mesh, its components, the proxy and its
-    problems, and the largest tile the budget allows."""
+    problems, the largest tile the budget allows with ``n_workers`` refined at once, and the
+    largest asked for (``requested_tile_faces``, None for the budget's)."""
 
     mesh: FileMesh
     component: np.ndarray
