@@ -195,7 +195,7 @@ def check_memory(n_faces: int, max_memory: int | str = DEFAULT_MAX_MEMORY, copie
     needed = full_distance_bytes(n_faces) + (copies - 1) * 4 * n_faces**2  # float32 copies
     if needed > budget:
         raise MemoryBudgetError(
-            f"{n_faces} faces need about {format_bytes(needed)} for the dense method "
+            f"{n_faces} faces need about {format_bytes(needed, round_up=True)} for the dense method "
             f"({n_faces}x{n_faces} float32 affinity), over the {format_bytes(budget)} budget; {advice}"
         )
 

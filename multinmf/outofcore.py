@@ -92,7 +92,7 @@ def tile_faces(budget: int, n_vertices: int, n_faces: int, n_workers: int = 1) -
     tiles refined at once (the main process's per-vertex arrays are spilled to files then)."""
     floor = memory_floor(n_vertices, n_faces, n_workers)
     if budget < floor:
-        raise MemoryBudgetError(f"a {format_bytes(budget)} budget is below the {format_bytes(floor)} needed out "
+        raise MemoryBudgetError(f"a {format_bytes(budget)} budget is below the {format_bytes(floor, round_up=True)} needed out "
                                 f"of core for {n_faces} faces and {n_vertices} vertices"
                                 + (f" with {n_workers} workers" if n_workers > 1 else ""))
     return (budget - _refining(n_workers)) // (n_workers * TILE_BYTES_PER_FACE)
@@ -293,7 +293,7 @@ def build_tiles(run: OutOfCoreRun, params: Params, directory: Path) -> list[Path
     if largest > run.max_tile_faces:  # a tile holds at least a cell and its halo, whatever the budget allows
         raise MemoryBudgetError(f"the densest part of the mesh needs tiles of {largest} faces with their halos, "
                                 f"more than the budget's {run.max_tile_faces}: it needs at least "
-                                f"{format_bytes(tile_budget(largest, run.n_workers))}")
+                                f"{format_bytes(tile_budget(largest, run.n_workers), round_up=True)}")
     grid = grid.split(counts, limit)
     record = spool_record(len(mesh.vertices), mesh.n_faces)
     spool_tiles(grid, cell_of_face, _progress(mesh, "tiles", params), record, directory)

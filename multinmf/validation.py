@@ -101,10 +101,13 @@ def _shown(value: Any, limit: int = 40) -> str:
     return text if len(text) <= limit else f"{text[:limit - 5]}...{text[-2:]}"
 
 
-def format_bytes(n: float) -> str:
-    """``n`` bytes in B, KiB, MiB or GiB, e.g. ``1.5 GiB``."""
+def format_bytes(n: float, round_up: bool = False) -> str:
+    """``n`` bytes in B, KiB, MiB or GiB, e.g. ``1.5 GiB``; ``round_up`` for an amount needed, so
+    that the figure shown is enough."""
     for unit in ("B", "KiB", "MiB", "GiB"):
         if n < 1024 or unit == "GiB":
-            return f"{n:.1f} {unit}" if unit != "B" else f"{int(n)} B"
+            if unit == "B":
+                return f"{math.ceil(n) if round_up else int(n)} B"
+            return f"{math.ceil(n * 10) / 10 if round_up else n:.1f} {unit}"
         n /= 1024
     raise AssertionError  # unreachable

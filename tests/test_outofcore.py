@@ -208,7 +208,8 @@ def test_a_budget_too_small_for_the_densest_cell_and_its_halo_is_refused(hand_fi
     error = capsys.readouterr().err.strip()
     assert len(error.splitlines()) == 1 and "densest part of the mesh needs tiles of 2222 faces" in error
     assert list(out.iterdir()) == [] and sorted(p.name for p in tmp_path.iterdir()) == ["out"]
-    assert len(OutOfCoreSolver(path, max_memory=outofcore.tile_budget(2222)).segment(4).labels) == FACES
+    needed = error.split("it needs at least ")[1]  # rounded up: enough when given back
+    assert len(OutOfCoreSolver(path, max_memory=needed).segment(4).labels) == FACES
 
 
 def test_the_cli_needs_binary_ply_out_of_core(tmp_path, capsys):
