@@ -92,8 +92,9 @@ def tile_faces(budget: int, n_vertices: int, n_faces: int, n_workers: int = 1) -
     tiles refined at once (the main process's per-vertex arrays are spilled to files then)."""
     floor = memory_floor(n_vertices, n_faces, n_workers)
     if budget < floor:
-        raise MemoryBudgetError(f"a {format_bytes(budget)} budget is below the {format_bytes(floor, round_up=True)} needed out "
-                                f"of core for {n_faces} faces and {n_vertices} vertices"
+        raise MemoryBudgetError(f"a {format_bytes(budget)} budget is below the "
+                                f"{format_bytes(floor, round_up=True)} needed out of core for {n_faces} faces and "
+                                f"{n_vertices} vertices"
                                 + (f" with {n_workers} workers" if n_workers > 1 else ""))
     return (budget - _refining(n_workers)) // (n_workers * TILE_BYTES_PER_FACE)
 
