@@ -36,6 +36,10 @@ AUTO_K_POWER = 0.7
 #: probably the GIL, held by the loop over the 78 block pairs of a 3000-face matrix).
 PROXY_TOL = 3e-3
 PROXY_SVD = "randomized"
+#: ... and its iterations run on a rank-128 approximation of the affinity
+#: (:func:`multinmf.nmf.symmetric_low_rank`; 1 % of its Frobenius norm on 3000-face proxies):
+#: three passes over the matrix instead of two per iteration.
+PROXY_RANK = 128
 
 
 @dataclass(frozen=True, eq=False)
@@ -175,7 +179,7 @@ def _factorize_block(affinity: np.ndarray, row_scale: np.ndarray, k: int, params
     options = {name: getattr(params, name) for name in ("sparsity", "mu", "max_iter", "tol")
                if getattr(params, name) is not None}
     if params.resolution == "multires":  # the proxy's NMF (the refinement's patches call sparse_nmf)
-        options = {"tol": PROXY_TOL, "svd": PROXY_SVD, **options}
+        options = {"tol": PROXY_TOL, "svd": PROXY_SVD, "approximation_rank": PROXY_RANK, **options}
     else:
         options = {"blocked": True, **options}
     runs = restarts(params)

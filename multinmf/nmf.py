@@ -69,6 +69,7 @@ __all__ = [
     "NMFResult",
     "sparse_nmf",
     "symmetric_matmul",
+    "symmetric_low_rank",
     "objective",
     "nnls_bpp",
     "default_regularization",
@@ -195,13 +196,17 @@ class _ImplicitS:
         self.symmetric = symmetric
         self.blocked = blocked
 
+    def _times(self, X: np.ndarray) -> np.ndarray:
+        """``A @ X`` for ``X (m, c)`` of ``A.dtype``."""
+        return self.A @ X
+
     def S_Ht(self, H: np.ndarray) -> np.ndarray:
         """``S @ H.T`` for ``H (k, m)``; returns (n, k) float64."""
         if self.blocked:
             P = symmetric_matmul(self.A, np.ascontiguousarray(H.T, dtype=self.dtype))
         else:
             Hc = np.ascontiguousarray(H, dtype=self.dtype)
-            P = (self.A @ Hc.T).astype(np.float64)
+            P = self._times(Hc.T).astype(np.float64)
         if self.rs is not None:
             P *= self.rs[:, None]
         return P
@@ -214,7 +219,7 @@ class _ImplicitS:
         if self.blocked:
             return np.ascontiguousarray(symmetric_matmul(self.A, Xn).T)
         if self.symmetric:
-            P = self.A @ Xn  # = A^T (rs W)   (n, k)
+            P = self._times(Xn)  # = A^T (rs W)   (n, k)
             return np.ascontiguousarray(P.T, dtype=np.float64)
         return np.ascontiguousarray(Xn.T @ self.A, dtype=np.float64)
 
@@ -223,7 +228,7 @@ class _ImplicitS:
         X = np.asarray(X)
         vec = X.ndim == 1
         X2 = X.reshape(self.m, -1)
-        P = (self.A @ np.ascontiguousarray(X2, dtype=self.dtype)).astype(np.float64)
+        P = self._times(np.ascontiguousarray(X2, dtype=self.dtype)).astype(np.float64)
         if self.rs is not None:
             P *= self.rs[:, None]
         return P.ravel() if vec else P
@@ -236,7 +241,7 @@ class _ImplicitS:
             Y2 = Y2 * self.rs[:, None]
         Y2 = np.ascontiguousarray(Y2, dtype=self.dtype)
         if self.symmetric:
-            P = self.A @ Y2
+            P = self._times(Y2)
         else:
             P = (Y2.T @ self.A).T
         P = P.astype(np.float64)
@@ -256,6 +261,46 @@ class _ImplicitS:
         """Explicit ``S`` (float64). Only used when ``min(n, m)`` is tiny."""
         S = np.asarray(self.A, dtype=np.float64)
         return S * self.rs[:, None] if self.rs is not None else S.copy()
+
+
+class _LowRankS(_ImplicitS):
+    """Products with ``S = diag(row_scale) @ Q T Q^T``, a rank-r approximation of a symmetric
+    ``A`` (:func:`symmetric_low_rank`): three thin products instead of a pass over ``A``."""
+
+    def __init__(self, A: np.ndarray, row_scale: np.ndarray | None, rank: int, rng: np.random.Generator):
+        super().__init__(A, row_scale, symmetric=True)
+        self.Q, self.T = symmetric_low_rank(A, rank, rng)
+
+    def _times(self, X: np.ndarray) -> np.ndarray:
+        return self.Q @ (self.T @ (self.Q.T @ X))
+
+
+def symmetric_low_rank(A: np.ndarray, rank: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """``(Q, T)`` with ``A ≈ Q T Q^T`` for a symmetric ``A``, by a randomized range finder.
+
+    ``Q`` is an orthonormal basis of ``A^2 G`` (``G`` an (m, rank) Gaussian matrix: one power
+    iteration), ``T = Q^T A Q`` (Halko, Martinsson & Tropp 2011, algorithms 4.3 and 5.3): three
+    products of ``A`` with ``rank`` columns and one QR.
+
+    Parameters
+    ----------
+    A : (m, m) float array
+        Symmetric.
+    rank : int
+        Columns of ``Q``, ``<= m``.
+    rng : numpy.random.Generator
+        Draws ``G``.
+
+    Returns
+    -------
+    Q : (m, rank) array of ``A.dtype``
+    T : (rank, rank) array of ``A.dtype``, symmetric
+    """
+    Y = A @ rng.standard_normal((len(A), rank)).astype(A.dtype)
+    Y /= np.maximum(np.linalg.norm(Y, axis=0), np.finfo(A.dtype).tiny)
+    Q = np.linalg.qr(A @ Y)[0]
+    T = Q.T @ (A @ Q)
+    return Q, (T + T.T) / 2
 
 
 def _scan(A: np.ndarray, rs: np.ndarray | None) -> tuple[float, float]:
@@ -789,6 +834,7 @@ def sparse_nmf(
     init: Literal["nndsvd", "random", "kmeans"] | tuple[np.ndarray, np.ndarray] = "nndsvd",
     svd: Literal["arpack", "randomized"] = "arpack",
     blocked: bool = False,
+    approximation_rank: int | None = None,
     max_iter: int = 200,
     tol: float = 1e-3,
     seed: int | None = 0,
@@ -839,6 +885,11 @@ def sparse_nmf(
         With ``symmetric``: the products of the iterations by :func:`symmetric_matmul`, which reads
         only the blocks on and above the diagonal of ``A`` (faster once ``A`` outgrows the cache;
         the same products up to float32 rounding). The SVD's matrix-vector products stay BLAS's.
+    approximation_rank : int, optional
+        With ``symmetric``: iterate on ``A ≈ Q T Q^T`` of this rank (:func:`symmetric_low_rank`,
+        drawn from ``seed``) instead of ``A``, where it is less than half of ``m``: three passes
+        over ``A`` in all, then products of ``O(m r k)``. The objective keeps ``||S||_F^2`` of
+        ``A`` itself. An approximation: the factors differ from those of ``A``.
     max_iter : int
         Maximum number of outer iterations (``>= 0``).
     tol : float
@@ -892,6 +943,10 @@ def sparse_nmf(
             raise ParameterError("symmetric=True but A is not symmetric")
     elif blocked:
         raise ParameterError("blocked=True requires symmetric=True")
+    if approximation_rank is not None:
+        approximation_rank = check_integer("approximation_rank", approximation_rank, 1)
+        if not symmetric or blocked:
+            raise ParameterError("approximation_rank requires symmetric=True and blocked=False")
     rs = _check_row_scale(row_scale, n)
     normS2, sumS = _scan(A, rs)  # also checks finite / non-negative
 
@@ -901,8 +956,11 @@ def sparse_nmf(
     mu_ = mu_d if mu_ is None else mu_
     mean_S = sumS / (n * m)
 
-    op = _ImplicitS(A, rs, symmetric, blocked)
     rng = np.random.default_rng(seed)
+    if approximation_rank is not None and 2 * approximation_rank < m:
+        op = _LowRankS(A, rs, approximation_rank, rng)
+    else:
+        op = _ImplicitS(A, rs, symmetric, blocked)
 
     # ---------------- init
     if W0 is not None:

@@ -32,6 +32,7 @@ from multinmf.nmf import (
     normalize_memberships,
     objective,
     sparse_nmf,
+    symmetric_low_rank,
     symmetric_matmul,
 )
 from multinmf.affinity import prepare_affinity
@@ -354,6 +355,39 @@ def test_randomized_svd_start_matches_arpack(name):
     assert rand_index(s, lr, la) >= 0.99
 
 
+@pytest.mark.parametrize("m,rank", [(30, 8), (200, 20)])
+def test_symmetric_low_rank_reproduces_a_matrix_of_that_rank(m, rank):
+    rng = np.random.default_rng(m)
+    U = np.linalg.qr(rng.standard_normal((m, rank)))[0]
+    A = (U * rng.uniform(1.0, 10.0, rank)) @ U.T
+    Q, T = symmetric_low_rank(A, rank, np.random.default_rng(0))
+    assert Q.shape == (m, rank) and T.shape == (rank, rank)
+    np.testing.assert_allclose(Q.T @ Q, np.eye(rank), atol=1e-10)
+    np.testing.assert_allclose(T, T.T)
+    np.testing.assert_allclose(Q @ T @ Q.T, A, atol=1e-9 * np.abs(A).max())
+
+
+@pytest.mark.parametrize("name", SHAPES)
+def test_low_rank_iterations_give_the_parts_of_the_full_affinity(name):
+    s, P = mesh_problem(name)
+    full = mesh_run(name, "hals")
+    approximate = sparse_nmf(P.affinity, s.n_parts, row_scale=P.row_scale, symmetric=True, approximation_rank=64)
+    assert_monotone(approximate.objective, 1e-6)
+    assert approximate.objective[-1] == pytest.approx(full.objective[-1], rel=0.02)
+    la, lf = approximate.memberships.argmax(axis=0), full.memberships.argmax(axis=0)
+    assert rand_index(s, la, lf) >= 0.99
+    again = sparse_nmf(P.affinity, s.n_parts, row_scale=P.row_scale, symmetric=True, approximation_rank=64)
+    np.testing.assert_array_equal(again.H, approximate.H)
+
+
+def test_approximation_rank_of_half_the_matrix_or_more_iterates_on_the_matrix_itself():
+    s, P = mesh_problem("table")
+    m = P.affinity.shape[0]
+    for rank in (m // 2, m):
+        result = sparse_nmf(P.affinity, s.n_parts, row_scale=P.row_scale, symmetric=True, approximation_rank=rank)
+        np.testing.assert_array_equal(result.H, mesh_run("table", "hals").H)
+
+
 @pytest.mark.parametrize("name", SHAPES)
 def test_larger_sparsity_gives_sparser_memberships(name):
     factors = (0.0, 1.0, 10.0, 100.0)  # times the default lam
@@ -545,6 +579,9 @@ INVALID = {
     "max_iter float": (_SYM, 2, {"max_iter": 10.0}),
     "tol<0": (_SYM, 2, {"tol": -1.0}),
     "bad svd": (_SYM, 2, {"svd": "lanczos"}),
+    "approximation_rank 0": (_SYM, 2, {"symmetric": True, "approximation_rank": 0}),
+    "approximation_rank, not symmetric": (_SYM, 2, {"approximation_rank": 2}),
+    "approximation_rank and blocked": (_SYM, 2, {"symmetric": True, "blocked": True, "approximation_rank": 2}),
 }
 
 
