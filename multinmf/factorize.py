@@ -36,9 +36,10 @@ AUTO_K_POWER = 0.7
 #: probably the GIL, held by the loop over the 78 block pairs of a 3000-face matrix).
 PROXY_TOL = 3e-3
 PROXY_SVD = "randomized"
-#: ... and its iterations run on a rank-128 approximation of the affinity
-#: (:func:`multinmf.nmf.symmetric_low_rank`; 1 % of its Frobenius norm on 3000-face proxies):
-#: three passes over the matrix instead of two per iteration.
+#: Its iterations run on a rank-128 approximation of the affinity (:func:`multinmf.nmf.symmetric_low_rank`,
+#: within 0.9-1.4 % of it in Frobenius norm on the 3000-face proxies of PSB 1, 62 and 302): three
+#: passes over the matrix in all instead of two an iteration (a candidate of PSB 62 at k = 8 on one
+#: thread: 0.26 s instead of 0.87 s), the benchmark's RI error within 0.001 (experiments/README.md).
 PROXY_RANK = 128
 
 
