@@ -887,9 +887,10 @@ def sparse_nmf(
         the same products up to float32 rounding). The SVD's matrix-vector products stay BLAS's.
     approximation_rank : int, optional
         With ``symmetric``: iterate on ``A ≈ Q T Q^T`` of this rank (:func:`symmetric_low_rank`,
-        drawn from ``seed``) instead of ``A``, where it is less than half of ``m``: three passes
-        over ``A`` in all, then products of ``O(m r k)``. The objective keeps ``||S||_F^2`` of
-        ``A`` itself. An approximation: the factors differ from those of ``A``.
+        drawn from ``seed``) instead of ``A``, where it is less than half of ``m`` and at least
+        ``4 k`` (a rank-k factorisation of a matrix of rank near k would fit its truncation):
+        three passes over ``A`` in all, then products of ``O(m r k)``. The objective keeps
+        ``||S||_F^2`` of ``A`` itself. An approximation: the factors differ from those of ``A``.
     max_iter : int
         Maximum number of outer iterations (``>= 0``).
     tol : float
@@ -957,7 +958,7 @@ def sparse_nmf(
     mean_S = sumS / (n * m)
 
     rng = np.random.default_rng(seed)
-    if approximation_rank is not None and 2 * approximation_rank < m:
+    if approximation_rank is not None and 2 * approximation_rank < m and approximation_rank >= 4 * k:
         op = _LowRankS(A, rs, approximation_rank, rng)
     else:
         op = _ImplicitS(A, rs, symmetric, blocked)

@@ -380,10 +380,10 @@ def test_low_rank_iterations_give_the_parts_of_the_full_affinity(name):
     np.testing.assert_array_equal(again.H, approximate.H)
 
 
-def test_approximation_rank_of_half_the_matrix_or_more_iterates_on_the_matrix_itself():
+def test_approximation_rank_of_half_the_matrix_or_below_4k_iterates_on_the_matrix_itself():
     s, P = mesh_problem("table")
     m = P.affinity.shape[0]
-    for rank in (m // 2, m):
+    for rank in (m // 2, m, 4 * s.n_parts - 1):
         result = sparse_nmf(P.affinity, s.n_parts, row_scale=P.row_scale, symmetric=True, approximation_rank=rank)
         np.testing.assert_array_equal(result.H, mesh_run("table", "hals").H)
 
