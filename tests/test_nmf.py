@@ -374,6 +374,7 @@ def test_low_rank_iterations_give_the_parts_of_the_full_affinity(name):
     approximate = sparse_nmf(P.affinity, s.n_parts, row_scale=P.row_scale, symmetric=True, approximation_rank=64)
     assert_monotone(approximate.objective, 1e-6)
     assert approximate.objective[-1] == pytest.approx(full.objective[-1], rel=0.02)
+    assert not np.array_equal(approximate.H, full.H)  # the approximation did run
     la, lf = approximate.memberships.argmax(axis=0), full.memberships.argmax(axis=0)
     assert rand_index(s, la, lf) >= 0.99
     again = sparse_nmf(P.affinity, s.n_parts, row_scale=P.row_scale, symmetric=True, approximation_rank=64)
