@@ -12,7 +12,9 @@ The matrix is never formed: ``S = diag(row_scale) @ A`` with ``A`` a dense
 ``row_scale`` typically ``1 / A.sum(1)`` so that ``S`` is row-stochastic.
 Only the products ``S H^T`` and ``W^T S`` are ever computed, each one a single
 BLAS call against ``A`` with ``k`` right-hand sides, plus one blocked pass over
-``A`` at the start for ``||S||_F^2``, the row sums and input validation.
+``A`` at the start for ``||S||_F^2``, the row sums and input validation. With
+``approximation_rank`` the iterations read a low-rank ``Q T Q^T`` instead of ``A``
+(:func:`symmetric_low_rank`).
 
 Two solvers share the same API:
 
