@@ -11,7 +11,7 @@ from typing import Callable, Iterable, Iterator, Sequence
 import fast_simplification
 import numpy as np
 
-from .mesh import BLOCK_FACES, blocks, row_hashes
+from .mesh import BLOCK_FACES, blocks, for_each_block, row_hashes
 
 
 def decimate(vertices: np.ndarray, faces: np.ndarray, target: int) -> tuple[np.ndarray, np.ndarray]:
@@ -316,9 +316,12 @@ def _cluster_vertices(vertices: np.ndarray, faces: np.ndarray,
     if cell_id is None:
         return vertices, faces, np.arange(len(faces))
     inside = np.empty(faces.shape, dtype=bool)  # inside[f, c]: the edge from corner c to corner c + 1
-    for block in blocks(len(faces)):
+
+    def fill(block: slice) -> None:
         corner_cell = cell_id.take(faces[block])
         inside[block] = corner_cell == _next_corners(corner_cell)
+
+    for_each_block(len(faces), fill)
     inside[:, 2] &= ~(inside[:, 0] & inside[:, 1])  # two edges already join a face's corners in one cell
     return _merge_connected(vertices, faces, *_edge_ends(faces, inside))
 

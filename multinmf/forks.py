@@ -1,8 +1,9 @@
 """Independent work shared out among the cores, each on one BLAS thread: in forked processes
 (Linux) the rows of the all-pairs distances (:mod:`multinmf.distances`) and the factorisations of
 the candidate affinities at full resolution (:func:`fork_map`); in threads the candidate
-affinities themselves and the proxy's factorisations of them (:func:`thread_map`), whose work is
-NumPy element-wise passes and BLAS products, which release the GIL."""
+affinities themselves, the proxy's factorisations of them, and the per-face passes and sorts of
+large meshes (:func:`thread_map`), whose work is NumPy element-wise passes, sorts and BLAS
+products, which release the GIL."""
 
 from __future__ import annotations
 

@@ -24,7 +24,8 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components
 
-from .mesh import Mesh, blocks
+from .forks import thread_map, usable_cpus
+from .mesh import Mesh, for_each_block
 from .validation import check_choice
 
 #: Local distances are floored at this fraction of their mean: scipy's graph routines treat a
@@ -122,7 +123,9 @@ def sorted_with_order(keys: np.ndarray, n_keys: int) -> tuple[np.ndarray, np.nda
     NumPy sorts values several times faster than it argsorts them (32M int64 keys: 0.43 s against
     5.1 s), so ``(key, index)`` pairs are sorted packed in one int64. When a key and an index do not
     fit in 63 bits together, the keys are first split by their top bits (a radix sort of small
-    integers, stable) and each bucket is sorted packed on its keys' lower bits.
+    integers, stable) and each bucket is sorted packed on its keys' lower bits. Both steps share
+    the work among the usable CPUs in threads (NumPy's sorts release the GIL): the first by parts
+    of the keys, the second by runs of buckets of about equal size.
     """
     keys = np.asarray(keys, dtype=np.int64)
     n = len(keys)
@@ -139,22 +142,39 @@ def sorted_with_order(keys: np.ndarray, n_keys: int) -> tuple[np.ndarray, np.nda
         packed.sort()
         return packed >> index_bits, packed & index_mask
     low_bits = key_bits - bucket_bits
-    bucket = (keys >> low_bits).astype(np.uint16)
-    by_bucket = np.argsort(bucket, kind="stable")
-    bounds = np.zeros((1 << bucket_bits) + 1, dtype=np.int64)
-    np.cumsum(np.bincount(bucket, minlength=1 << bucket_bits), out=bounds[1:])
-    del bucket
+    n_buckets = 1 << bucket_bits
+
+    def bucketed(part: slice) -> tuple[np.ndarray, np.ndarray]:
+        """The indices of a part of the keys in the order of their buckets, and the bounds of each
+        bucket's run among them."""
+        bucket = (keys[part] >> low_bits).astype(np.uint16)
+        order = np.argsort(bucket, kind="stable")
+        order += part.start
+        bounds = np.zeros(n_buckets + 1, dtype=np.int64)
+        np.cumsum(np.bincount(bucket, minlength=n_buckets), out=bounds[1:])
+        return order, bounds
+
+    step = -(-n // usable_cpus())
+    parts = [slice(first, first + step) for first in range(0, n, step)]
+    by_part = thread_map(bucketed, parts)
+    bounds = np.sum([part_bounds for _, part_bounds in by_part], axis=0)
     sorted_keys, order = np.empty_like(keys), np.empty(n, dtype=np.int64)
-    for b in np.flatnonzero(np.diff(bounds)):
-        index = by_bucket[bounds[b]:bounds[b + 1]]
-        packed = keys.take(index)
-        packed &= (1 << low_bits) - 1
-        packed <<= index_bits
-        packed |= index
-        packed.sort()
-        np.bitwise_and(packed, index_mask, out=order[bounds[b]:bounds[b + 1]])
-        packed >>= index_bits
-        np.bitwise_or(packed, int(b) << low_bits, out=sorted_keys[bounds[b]:bounds[b + 1]])
+
+    def sort_buckets(buckets: np.ndarray) -> None:
+        for b in buckets:
+            index = np.concatenate([part_order[part_bounds[b]:part_bounds[b + 1]] for part_order, part_bounds in by_part])
+            packed = keys.take(index)
+            packed &= (1 << low_bits) - 1
+            packed <<= index_bits
+            packed |= index
+            packed.sort()
+            np.bitwise_and(packed, index_mask, out=order[bounds[b]:bounds[b + 1]])
+            packed >>= index_bits
+            np.bitwise_or(packed, int(b) << low_bits, out=sorted_keys[bounds[b]:bounds[b + 1]])
+
+    filled = np.flatnonzero(np.diff(bounds))
+    shares = np.searchsorted(bounds[filled], np.arange(1, len(parts)) * n / len(parts))
+    thread_map(sort_buckets, np.split(filled, shares))
     return sorted_keys, order
 
 
@@ -261,10 +281,10 @@ def _corner_edges(faces: np.ndarray, face: np.ndarray, corner: np.ndarray) -> np
     """(e, 2) int64 ``(lo, hi)`` vertices of half-edge ``corner`` of each ``face``."""
     flat = faces.ravel()
     at = 3 * face
-    start = flat.take(at + corner)
-    corner = corner + 1
-    corner[corner == 3] = 0
     at += corner
+    start = flat.take(at)
+    at += 1  # the next corner, 0 after 2
+    at[corner == 2] -= 3
     end = flat.take(at)
     out = np.empty((len(face), 2), dtype=np.int64)
     np.minimum(start, end, out=out[:, 0])
@@ -352,13 +372,16 @@ def edge_bend(mesh: Mesh, pairs: np.ndarray, eta: float, angular: str) -> np.nda
     check_choice("angular", angular, ANGULAR_TERMS)
     c, n = mesh.face_centroids, mesh.face_normals
     bend = np.empty(len(pairs))
-    for block in blocks(len(pairs)):  # small gathers: (e, 3) copies of every pair cost 2x the time
+
+    def fill(block: slice) -> None:  # small gathers: (e, 3) copies of every pair cost 2x the time
         i, j = pairs[block, 0], pairs[block, 1]
         ni, nj = n.take(i, axis=0), n.take(j, axis=0)
         concave = np.einsum("ij,ij->i", c.take(j, axis=0) - c.take(i, axis=0), ni - nj) > 0
         cosine = np.einsum("ij,ij->i", ni, nj)
         turn = np.arccos(np.clip(cosine, -1.0, 1.0)) if angular == "angle" else 1.0 - cosine
         bend[block] = np.where(concave, 1.0, eta) * turn
+
+    for_each_block(len(pairs), fill)
     return bend
 
 

@@ -16,7 +16,7 @@ from scipy.sparse.csgraph import dijkstra
 from scipy.spatial import cKDTree
 
 from .graph import CREASE_ANGLE, DualGraph, edge_bend, shared_edge_lengths
-from .mesh import Mesh, blocks, dense_ids
+from .mesh import Mesh, dense_ids, for_each_block
 
 #: Default smallest region, as a fraction of the surface area (the pipeline's
 #: ``min_region_fraction``, :class:`multinmf.params.Params`).
@@ -215,9 +215,12 @@ def crease_patches(mesh: Mesh, graph: DualGraph, angle: float = CREASE_ANGLE) ->
     i, j = graph.pairs.T
     normals = mesh.normalized.face_normals
     smooth = np.empty(len(i), dtype=bool)
-    for block in blocks(len(i)):  # small gathers: two (e, 3) copies cost 2x the time at 10M faces
+
+    def fill(block: slice) -> None:  # small gathers: two (e, 3) copies cost 2x the time at 10M faces
         smooth[block] = np.einsum("ij,ij->i", normals.take(i[block], axis=0),
                                   normals.take(j[block], axis=0)) > np.cos(np.radians(angle))
+
+    for_each_block(len(i), fill)
     count, patch = graph.components(smooth)
     return count, patch, smooth
 

@@ -10,11 +10,12 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from functools import cached_property
-from typing import Any, Iterator
+from typing import Any, Callable, Iterator
 
 import numpy as np
 
 from .errors import MeshError
+from .forks import thread_map, usable_cpus
 from .validation import parse_bytes
 
 #: Meshes whose bounding box is wider than ``2**SAFE_SCALE_EXPONENT`` or narrower than
@@ -69,11 +70,14 @@ class Mesh:
         overwrite the cross products a block at a time, so no (m, 3) array is kept for them."""
         cross, centroids = face_geometry(self.vertices, self.faces)
         areas = np.empty(self.n_faces)
-        for block in blocks(self.n_faces):
+
+        def normalise(block: slice) -> None:
             areas[block] = 0.5 * np.linalg.norm(cross[block], axis=1)
             norm = 2.0 * areas[block]
             safe = np.where(norm > 0, norm, 1.0)
             cross[block] = np.where(norm[:, None] > 0, cross[block] / safe[:, None], 0.0)
+
+        for_each_block(self.n_faces, normalise)
         return centroids, areas, cross
 
     @property
@@ -208,7 +212,8 @@ def face_geometry(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, 
     m = len(faces)
     cross, centroids = np.empty((m, 3)), np.empty((m, 3))
     columns = [np.ascontiguousarray(vertices[:, k], dtype=np.float64) for k in range(3)]  # (n,) gathers beat (n, 3)
-    for block in blocks(m):
+
+    def fill(block: slice) -> None:
         u, v = [], []
         for k, x in enumerate(columns):
             a, b, c = (x.take(faces[block, corner]) for corner in range(3))
@@ -220,6 +225,8 @@ def face_geometry(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, 
         for k, (i, j) in enumerate([(1, 2), (2, 0), (0, 1)]):  # np.cross's products and differences
             np.multiply(u[i], v[j], out=cross[block, k])
             cross[block, k] -= u[j] * v[i]
+
+    for_each_block(m, fill)
     return cross, centroids
 
 
@@ -249,6 +256,15 @@ def blocks(n: int) -> Iterator[slice]:
     """Slices of ``BLOCK_FACES`` over ``range(n)``: per-face computations made a block at a time
     keep their temporaries in the cache (and out of the peak memory)."""
     return (slice(start, min(start + BLOCK_FACES, n)) for start in range(0, n, BLOCK_FACES))
+
+
+def for_each_block(n: int, body: Callable[[slice], None]) -> None:
+    """``body(block)`` for every slice of :func:`blocks` over ``range(n)``, the blocks shared out
+    among the usable CPUs in threads (:func:`multinmf.forks.thread_map`): for bodies of NumPy
+    passes, which release the GIL, that write only their own block's rows."""
+    every = list(blocks(n))
+    workers = min(usable_cpus(), len(every))
+    thread_map(lambda share: [body(block) for block in share], [every[w::workers] for w in range(workers)])
 
 
 def weighted_blocks(weights: np.ndarray, max_weight: int) -> Iterator[slice]:
