@@ -211,10 +211,11 @@ def prepare_affinity(
     area_weighted: bool = False,
     max_memory: int | str = DEFAULT_MAX_MEMORY,
     progress: bool = False,
+    thickness: float = 0.0,
 ) -> AffinityProblem:
     """Dual graph, distances and affinity of ``mesh`` (everything that does not depend on k).
 
-    ``delta``, ``eta`` and ``angular`` define the local distance
+    ``delta``, ``eta``, ``angular`` and ``thickness`` define the local distance
     (:func:`multinmf.graph.local_distances`). With ``area_weighted`` the affinity becomes
     ``a_i K_ij a_j`` (``a``: face areas over their mean), so that the Markov matrix
     ``S_ij = K_ij a_j / sum_l K_il a_l`` averages over the surface rather than over faces,
@@ -230,7 +231,7 @@ def prepare_affinity(
     check_choice("affinity", affinity, KERNELS)
     [problem] = prepare_affinities(mesh, affinity=affinity, delta=delta, eta=eta, angular=angular,
                                    sigma=sigma, area_weighted=area_weighted, max_memory=max_memory,
-                                   progress=progress)
+                                   progress=progress, thickness=thickness)
     return problem
 
 
@@ -247,6 +248,7 @@ def prepare_affinities(
     progress: bool = False,
     advice: str = FULL_RESOLUTION_ADVICE,
     exact_distances: bool = True,
+    thickness: float = 0.0,
 ) -> list[AffinityProblem]:
     """The affinity problems of ``mesh``: one per kind, two (:data:`ADAPTIVE`) for ``"adaptive"``.
 
@@ -259,13 +261,14 @@ def prepare_affinities(
     """
     check_unit_interval("delta", delta)
     check_non_negative("eta", eta)
+    check_non_negative("thickness", thickness)
     check_choice("affinity", affinity, AFFINITIES)
     kinds = ADAPTIVE if affinity == "adaptive" else (affinity,)
     check_memory(mesh.n_faces, max_memory, copies=len(kinds), advice=advice)
     timer = Timer()
     with timer.stage("graph"):
         graph = dual_graph(mesh)
-        weights = local_distances(mesh, graph, delta=delta, eta=eta, angular=angular)
+        weights = local_distances(mesh, graph, delta=delta, eta=eta, angular=angular, thickness=thickness)
     with timer.stage("distances"), progress_bar(mesh.n_faces, "distances", progress) as bar:
         G = geodesic_distances(graph, weights, exact=exact_distances, progress=bar.update)
 

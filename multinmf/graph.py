@@ -3,9 +3,10 @@
 The local distance between two faces that share an edge mixes a geodesic and an angular term
 (Katz & Tal 2003; Liu & Zhang 2004)::
 
-    d_ij = delta * geod_ij / mean(geod) + (1 - delta) * ang_ij / mean(ang)
+    d_ij = delta * geod_ij / mean(geod) + (1 - delta) * ang_ij / mean(ang) + thickness * sdf_ij / mean(sdf)
     geod_ij = |c_i - m_e| + |m_e - c_j|      (centroid -> shared-edge midpoint -> centroid)
     ang_ij  = eta_ij * theta_ij              eta = 1 on concave edges, ``eta`` on convex ones
+    sdf_ij  = |log SDF_i - log SDF_j|        the change of thickness (shape diameter function)
 
 ``theta_ij`` is the dihedral angle between the face normals (``angular="angle"``, the default).
 Katz & Tal's ``1 - cos theta_ij`` (``angular="cosine"``, the paper's choice) is about
@@ -13,6 +14,10 @@ Katz & Tal's ``1 - cos theta_ij`` (``angular="cosine"``, the paper's choice) is 
 the summed bend along a path fades with the resolution while sharp creases keep their weight,
 and the same shape gets different distances at different face counts. The angle sums to the
 total turning of the path whatever the triangulation.
+
+The thickness term (Shapira, Shamir & Cohen-Or 2008's volumetric cue) lengthens the paths across
+a change of the volume's thickness (a neck, a wrist, a fin's root) that no crease marks;
+:mod:`multinmf.sdf` computes it.
 """
 
 from __future__ import annotations
@@ -26,6 +31,7 @@ from scipy.sparse.csgraph import connected_components
 
 from .forks import thread_map, usable_cpus
 from .mesh import Mesh, for_each_block
+from .sdf import shape_diameter
 from .validation import check_choice
 
 #: Local distances are floored at this fraction of their mean: scipy's graph routines treat a
@@ -37,6 +43,10 @@ ANGULAR_TERMS = ("angle", "cosine")
 #: pipeline's defaults, :class:`multinmf.params.Params`).
 DELTA = 0.03
 ETA = 0.15
+#: Weight of the thickness-change term (shape diameter function) of the local distance in the
+#: multires pipeline, chosen on the benchmark's choice half (experiments/README.md, "The thickness
+#: term"); ``--resolution full`` keeps the paper's local distance (weight 0).
+THICKNESS = 1.0
 #: Edges whose faces' normals differ by more than this many degrees are sharp creases (crease
 #: snapping in :mod:`multinmf.labels`, the crease figure of :mod:`multinmf.metrics`); a fillet
 #: turning the surface by more within a proxy edge is a soft crease (:func:`multinmf.labels.loose_patches`).
@@ -386,7 +396,8 @@ def edge_bend(mesh: Mesh, pairs: np.ndarray, eta: float, angular: str) -> np.nda
 
 
 def local_distances(
-    mesh: Mesh, graph: DualGraph, delta: float = DELTA, eta: float = ETA, angular: str = "angle"
+    mesh: Mesh, graph: DualGraph, delta: float = DELTA, eta: float = ETA, angular: str = "angle",
+    thickness: float = 0.0,
 ) -> np.ndarray:
     """Local distance of every dual-graph edge.
 
@@ -400,6 +411,10 @@ def local_distances(
         Weight of the angular term on convex edges (concave edges weigh 1).
     angular : {"angle", "cosine"}
         Angular term: the dihedral angle θ in radians, or ``1 - cos θ`` (see the module docstring).
+    thickness : float
+        Weight of a third term, the change of thickness ``|log sdf_i - log sdf_j|`` over its mean
+        (shape diameter function, :func:`multinmf.sdf.shape_diameter`: 30 rays a face, for
+        meshes of a few thousand faces such as a proxy); 0, the paper's distance, leaves it out.
 
     Returns
     -------
@@ -415,6 +430,9 @@ def local_distances(
     geod = np.linalg.norm(c[i] - midpoint, axis=1) + np.linalg.norm(midpoint - c[j], axis=1)
     ang = edge_bend(mesh, graph.pairs, eta, angular)
     dist = delta * _normalised(geod) + (1.0 - delta) * _normalised(ang)
+    if thickness > 0:
+        log_sdf = np.log(shape_diameter(mesh, graph))
+        dist += thickness * _normalised(np.abs(log_sdf[i] - log_sdf[j]))
     mean = dist.mean()
     return np.maximum(dist, _MIN_RELATIVE_DISTANCE * (mean if mean > 0 else 1.0))
 

@@ -16,7 +16,7 @@ from typing import Any, Callable, Sequence
 
 from .affinity import AFFINITIES, DEFAULT_MAX_MEMORY
 from .errors import ParameterError
-from .graph import ANGULAR_TERMS, DELTA, ETA
+from .graph import ANGULAR_TERMS, DELTA, ETA, THICKNESS
 from .labels import MIN_REGION_FRACTION
 from .nmf import INITS, SOLVERS
 from .validation import (MAX_SEED, check_choice, check_integer, check_non_negative, check_positive,
@@ -116,6 +116,10 @@ class Params:
     eta: float = _number(ETA, "angular weight of convex edges (concave edges weigh 1)", stage=PREPARE)
     angular: str = _choice("angle", ANGULAR_TERMS, "angular term of the local distance: the dihedral angle, "
                            "which sums to the same bend at any face count, or the paper's 1 - cos", PREPARE)
+    thickness: float | None = _number(None, "weight of the thickness-change term of the local distance, "
+                                      "|log SDF_i - log SDF_j| over its mean (SDF: the shape diameter function); "
+                                      f"0 leaves it out (default {THICKNESS} at multires, 0 at full resolution: "
+                                      "the paper's distance)", stage=PREPARE)
     area_weighted: bool = _switch(False, "weight the affinity by face areas (for uneven triangulations)",
                                   PREPARE)
     sparsity: float | None = _number(None, "L1 penalty λ on the memberships H (default scaled to the matrix)")
@@ -159,8 +163,16 @@ class Params:
     def affinity_options(self) -> dict[str, Any]:
         """The keywords of :func:`multinmf.affinity.prepare_affinities`."""
         return dict(affinity=self.affinity, sigma=self.sigma, delta=self.delta, eta=self.eta,
-                    angular=self.angular, area_weighted=self.area_weighted, max_memory=self.max_memory,
-                    progress=self.progress)
+                    angular=self.angular, thickness=self.local_thickness, area_weighted=self.area_weighted,
+                    max_memory=self.max_memory, progress=self.progress)
+
+    @property
+    def local_thickness(self) -> float:
+        """The weight of the thickness term: ``thickness``, or by default :data:`THICKNESS` at
+        multires and 0 (the paper's local distance) at full resolution."""
+        if self.thickness is not None:
+            return self.thickness
+        return THICKNESS if self.resolution == "multires" else 0.0
 
     def to_json(self) -> dict[str, Any]:
         """The parameters that shape a result (not ``progress``), for JSON summaries."""

@@ -112,7 +112,7 @@ def solve_patch(patch: PatchProblem) -> np.ndarray:
     to_patch = cKDTree(centroids).query(sub.face_centroids)[1]
     H0 = normalize_memberships(patch.memberships[:, to_patch]).astype(np.float64)
     affinity_keys = ("affinity", "sigma", "delta", "eta", "angular", "area_weighted")
-    problem = prepare_affinity(sub, **{key: options.pop(key) for key in affinity_keys})
+    problem = prepare_affinity(sub, **{key: options.pop(key) for key in affinity_keys})  # no thickness: an open piece
     result = sparse_nmf(problem.affinity, r, row_scale=problem.row_scale, symmetric=True,
                         init=(H0.T.copy(), H0), **options)
     to_sub = cKDTree(sub.face_centroids).query(centroids)[1]

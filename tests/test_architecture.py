@@ -9,8 +9,8 @@ import pytest
 
 PACKAGE = Path(__file__).resolve().parents[1] / "multinmf"
 #: The README's "the method" table, top to bottom: a module may import only modules before it.
-LAYERS = ["errors", "validation", "progress", "fileio", "colors", "forks", "mesh", "formats", "decimate", "graph",
-          "distances", "affinity", "nmf", "spectral", "graphcut", "metrics", "concavity", "labels", "hierarchy",
+LAYERS = ["errors", "validation", "progress", "fileio", "colors", "forks", "mesh", "formats", "decimate", "sdf",
+          "graph", "distances", "affinity", "nmf", "spectral", "graphcut", "metrics", "concavity", "labels", "hierarchy",
           "datasets", "params", "factorize",
           "result", "refine", "multires", "tiles", "outofcore", "api", "estimator", "render", "viewer", "outputs", "cluster", "batch", "evaluate", "cli"]
 #: One algorithm, kept whole.

@@ -77,7 +77,9 @@ def test_human_row_is_leave_one_out(psb):
 
 
 def test_pipeline_scores_the_synthetic_parts_well(psb):
-    row = evaluate_model(discover(psb, ["1"])[0], segmenter("protocol"))
+    # at k = 4 one of the table's four like legs joins the top, the humans' the last: which one is a
+    # tie, and the thickness term breaks it for another leg (RI 0.22 against that segmentation)
+    row = evaluate_model(discover(psb, ["1"])[0], segmenter("protocol", thickness=0.0))
     assert row["k"] == "4,5" and row["ri"] < 0.05
 
 

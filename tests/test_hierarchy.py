@@ -104,7 +104,9 @@ def test_any_flat_levels_nest(fine, coarse, n_strips):
 @pytest.fixture(scope="module")
 def starfish_solver():
     shape = datasets.make("starfish", 2000)
-    return SegmentationSolver(shape.vertices, shape.faces, progress=False)
+    # the nesting under test, not the local distance: with the thickness term the flat k = 2 run puts
+    # two arms in one factor (3 regions), so the levels' region counts would not be their k
+    return SegmentationSolver(shape.vertices, shape.faces, progress=False, thickness=0.0)
 
 
 def test_segment_nested_keeps_the_finest_level_and_nests(starfish_solver):
