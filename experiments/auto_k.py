@@ -29,6 +29,7 @@ Usage::
 
 from __future__ import annotations
 
+import functools
 import pickle
 import sys
 from pathlib import Path
@@ -174,6 +175,17 @@ def report(models: list[dict]) -> str:
     ]) + "\n"
 
 
+def cached_features(model: common.Model, cache: Path, fingerprint: str) -> dict:
+    """:func:`model_features`, kept in ``cache`` under the package's code fingerprint."""
+    path = cache / f"{model.id}_{fingerprint}.pkl"
+    if path.is_file():
+        return pickle.loads(path.read_bytes())
+    features = model_features(model)
+    path.write_bytes(pickle.dumps(features))
+    common.log(f"model {model.id} ({model.category}) done")
+    return features
+
+
 def main() -> None:
     parser = common.base_parser(__doc__.splitlines()[0], seeds=1, jobs=True,
                                 models_help="comma-separated model ids (default: all)")
@@ -182,17 +194,7 @@ def main() -> None:
     args = parser.parse_args()
     models = common.load_models(common.parse_ids(args.models), args.psb)
     args.cache.mkdir(parents=True, exist_ok=True)
-    fingerprint = common.CodeSnapshot.take().fingerprint
-
-    def cached(model: common.Model) -> dict:
-        path = args.cache / f"{model.id}_{fingerprint}.pkl"
-        if path.is_file():
-            return pickle.loads(path.read_bytes())
-        features = model_features(model)
-        path.write_bytes(pickle.dumps(features))
-        common.log(f"model {model.id} ({model.category}) done")
-        return features
-
+    cached = functools.partial(cached_features, cache=args.cache, fingerprint=common.CodeSnapshot.take().fingerprint)
     with common.limit_threads(1):
         features = common.run_parallel(cached, models, args.jobs)
     common.write_markdown(args.out / "auto_k.md", report(features))

@@ -7,9 +7,8 @@ inside are kept within one standard deviation of their median and averaged, weig
 cosine of each ray to the inward normal. Faces whose rays leave the volume unhit (holes, a
 flipped face) take the mean of their neighbours' values.
 
-Ray casting uses Embree through ``embreex`` (``trimesh.ray.ray_pyembree``) when it is installed,
-and trimesh's own intersector otherwise (which needs ``rtree``). With Embree a 3000-face proxy
-takes about 0.05 s (90,000 rays) and a 30,000-face mesh 0.9 s.
+Rays are cast by Embree through ``embreex`` (a 3000-face proxy: about 0.05 s for its 90,000 rays;
+a 30,000-face mesh 0.9 s).
 """
 
 from __future__ import annotations
@@ -54,19 +53,22 @@ def _frames(normals: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _first_hits(vertices: np.ndarray, faces: np.ndarray, origins: np.ndarray, directions: np.ndarray) -> np.ndarray:
-    """(r,) int index of the first face hit by each ray, -1 for a miss."""
-    import trimesh
+    """(r,) int index of the first face hit by each ray of unit ``directions``, -1 for a miss.
 
-    tm = trimesh.Trimesh(vertices, faces, process=False)
+    Embree works in float32, so the scene is moved to the origin and scaled to a unit box first
+    (as trimesh does), which keeps the precision of the hits the same at any scale."""
     try:
-        from trimesh.ray.ray_pyembree import RayMeshIntersector
-    except ImportError:  # embreex missing: trimesh's own intersector (needs rtree)
-        from trimesh.ray.ray_triangle import RayMeshIntersector
-    try:
-        return np.asarray(RayMeshIntersector(tm).intersects_first(origins, directions), dtype=np.int64)
+        from embreex import rtcore_scene
+        from embreex.mesh_construction import TriangleMesh
     except ImportError as err:
         raise MultinmfError(f"the thickness term casts rays with embreex ({err}): pip install embreex, "
                             "or set thickness to 0") from None
+    low = vertices.min(axis=0)
+    scale = 1.0 / (float(np.ptp(vertices, axis=0).max()) or 1.0)
+    scene = rtcore_scene.EmbreeScene()
+    TriangleMesh(scene=scene, vertices=((vertices - low) * scale).astype(np.float32), indices=faces.astype(np.int32))
+    return np.asarray(scene.run(((origins - low) * scale).astype(np.float32), directions.astype(np.float32)),
+                      dtype=np.int64)
 
 
 def shape_diameter(mesh: Mesh, graph: Any = None, n_rays: int = N_RAYS, angle: float = CONE_ANGLE) -> np.ndarray:
