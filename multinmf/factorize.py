@@ -19,10 +19,11 @@ from .progress import progress_bar
 
 #: ``n_segments="auto"``: the k of 2 .. AUTO_K_MAX whose segmentation scores highest on
 #: (weakest boundary strength) x k ** AUTO_K_POWER (:func:`choose_k`). The power was chosen on one
-#: benchmark model per category and confirmed on the other two (experiments/README.md, "-k auto").
+#: benchmark model per category and confirmed on the other two, with the thickness term of the local
+#: distance (0.7 without it; experiments/README.md, "-k auto").
 AUTO_K = "auto"
 AUTO_K_MAX = 12
-AUTO_K_POWER = 0.7
+AUTO_K_POWER = 0.8
 #: NMF of a multires proxy, where ``tol`` is left to the solver: its labels only start the
 #: boundary refinement at full resolution, so the iterations stop at a relative objective
 #: decrease of 0.3 % (about 60 % of the solver's 1e-3 iterations; 1e-2 moved some models' labels)
