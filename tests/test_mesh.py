@@ -9,7 +9,7 @@ from hypothesis import given, settings, strategies as st
 
 from multinmf.errors import MeshError
 from multinmf.formats import as_mesh, load_mesh
-from multinmf.mesh import from_arrays, weighted_blocks
+from multinmf.mesh import BLOCK_FACES, for_each_block, from_arrays, weighted_blocks
 
 from conftest import grid, shared_file, tetrahedron
 
@@ -175,3 +175,22 @@ def test_weighted_blocks_cover_the_items_in_order_within_the_weight(weights, max
         assert weights[block].sum() <= max_weight or block.stop - block.start == 1
     for block, after in zip(found, found[1:]):  # each block as long as the weight allows
         assert weights[block.start:after.start + 1].sum() > max_weight
+
+
+@pytest.mark.parametrize("n", [0, 1, BLOCK_FACES, 3 * BLOCK_FACES + 5])
+def test_for_each_block_visits_every_item_once(n):
+    visits = np.zeros(n, dtype=np.int64)
+
+    def body(block: slice) -> None:
+        visits[block] += 1  # blocks are disjoint, so the threads never add to the same item
+
+    for_each_block(n, body)
+    assert np.array_equal(visits, np.ones(n, dtype=np.int64))
+
+
+def test_for_each_block_raises_what_its_body_raises():
+    def body(block: slice) -> None:
+        raise ValueError(f"block {block.start}")
+
+    with pytest.raises(ValueError, match="block"):
+        for_each_block(2 * BLOCK_FACES, body)
