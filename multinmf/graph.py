@@ -172,7 +172,7 @@ def sorted_with_order(keys: np.ndarray, n_keys: int) -> tuple[np.ndarray, np.nda
 
     def sort_buckets(buckets: np.ndarray) -> None:
         for b in buckets:
-            index = np.concatenate([part_order[part_bounds[b]:part_bounds[b + 1]] for part_order, part_bounds in by_part])
+            index = np.concatenate([part_order[bounds_of[b]:bounds_of[b + 1]] for part_order, bounds_of in by_part])
             packed = keys.take(index)
             packed &= (1 << low_bits) - 1
             packed <<= index_bits

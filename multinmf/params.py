@@ -175,8 +175,10 @@ class Params:
         return THICKNESS if self.resolution == "multires" else 0.0
 
     def to_json(self) -> dict[str, Any]:
-        """The parameters that shape a result (not ``progress``), for JSON summaries."""
-        return {key: value for key, value in dataclasses.asdict(self).items() if key != "progress"}
+        """The parameters that shape a result (not ``progress``; the thickness weight in effect), for
+        JSON summaries."""
+        shaping = {key: value for key, value in dataclasses.asdict(self).items() if key != "progress"}
+        return {**shaping, "thickness": self.local_thickness}
 
 
 def make_params(params: dict[str, Any], base: Params | None = None) -> Params:

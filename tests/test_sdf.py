@@ -82,3 +82,4 @@ def test_the_thickness_term_is_the_multires_default_and_full_resolution_keeps_th
     assert Params(resolution="full").local_thickness == 0.0
     assert Params(resolution="full", thickness=0.5).local_thickness == 0.5
     assert Params(thickness=0.0).affinity_options()["thickness"] == 0.0
+    assert Params(resolution="full").to_json()["thickness"] == 0.0  # the JSON summary's: the weight in effect
