@@ -62,7 +62,7 @@ def _first_hits(vertices: np.ndarray, faces: np.ndarray, origins: np.ndarray, di
         from embreex.mesh_construction import TriangleMesh
     except ImportError as err:
         raise MultinmfError(f"the thickness term casts rays with embreex ({err}): pip install embreex, "
-                            "or set thickness to 0") from None
+                            "or leave the term out (--thickness 0)") from None
     low = vertices.min(axis=0)
     scale = 1.0 / (float(np.ptp(vertices, axis=0).max()) or 1.0)
     scene = rtcore_scene.EmbreeScene()
