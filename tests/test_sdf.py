@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import sys
+
 import numpy as np
 import pytest
 import trimesh
@@ -83,3 +85,18 @@ def test_the_thickness_term_is_the_multires_default_and_full_resolution_keeps_th
     assert Params(resolution="full", thickness=0.5).local_thickness == 0.5
     assert Params(thickness=0.0).affinity_options()["thickness"] == 0.0
     assert Params(resolution="full").to_json()["thickness"] == 0.0  # the JSON summary's: the weight in effect
+
+
+def test_without_embreex_the_command_line_says_so_in_one_line_and_writes_nothing(tmp_path, capsys, monkeypatch):
+    from multinmf.cli import main
+
+    mesh = tmp_path / "starfish.off"
+    assert main(["generate", "starfish", "--faces", "1000", "-o", str(mesh)]) == 0
+    capsys.readouterr()
+    monkeypatch.setitem(sys.modules, "embreex", None)  # an import of embreex now fails
+    out = tmp_path / "out.ply"
+    assert main(["segment", str(mesh), "-k", "3", "-o", str(out), "--quiet"]) == 2
+    error = capsys.readouterr().err
+    assert error.count("\n") == 1 and str(mesh) in error and "--thickness 0" in error
+    assert not out.exists()
+    assert main(["segment", str(mesh), "-k", "3", "-o", str(out), "--quiet", "--thickness", "0"]) == 0
