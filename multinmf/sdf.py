@@ -71,13 +71,14 @@ def _first_hits(vertices: np.ndarray, faces: np.ndarray, origins: np.ndarray, di
                       dtype=np.int64)
 
 
-def shape_diameter(mesh: Mesh, graph: Any = None, n_rays: int = N_RAYS, angle: float = CONE_ANGLE) -> np.ndarray:
+def shape_diameter(mesh: Mesh, graph: Any, n_rays: int = N_RAYS, angle: float = CONE_ANGLE) -> np.ndarray:
     """(m,) float64 SDF of every face, in the mesh's length unit.
 
     The mesh's orientation is read from its signed volume: if it is negative (normals inward),
-    the rays are cast along the normals instead. With ``graph`` (the mesh's
+    the rays are cast along the normals instead. Over ``graph`` (the mesh's
     :class:`multinmf.graph.DualGraph`) faces without a valid hit take their neighbours' mean and
-    the log SDF is smoothed by :data:`SMOOTHING_PASSES` neighbour-averaging passes.
+    the log SDF is smoothed by :data:`SMOOTHING_PASSES` neighbour-averaging passes (faces without
+    neighbours take the median).
     """
     V, F = mesh.vertices, mesh.faces
     m = len(F)
@@ -117,7 +118,7 @@ def shape_diameter(mesh: Mesh, graph: Any = None, n_rays: int = N_RAYS, angle: f
     valid = total > 0
     if not valid.any():
         return np.full(m, diagonal)
-    if graph is None or len(graph.pairs) == 0:
+    if len(graph.pairs) == 0:
         sdf[~valid] = np.median(sdf[valid])
         return sdf
     return np.exp(_smooth_log(np.log(np.where(valid, sdf, 1.0)), valid, graph))
