@@ -30,11 +30,12 @@ AUTO_K_POWER = 0.8
 #: and NNDSVD takes its SVD from a randomized range finder (the same singular vectors to four
 #: digits from 6 block products instead of ARPACK's ~43 single-vector ones). Full resolution keeps
 #: the solver's settings, and its iterations read only the blocks on and above the diagonal of the
-#: affinity (``blocked``, :func:`multinmf.nmf.symmetric_matmul`: 0.63x the CPU time of a product at
+#: affinity (``blocked``, :func:`multinmf.nmf.symmetric_matmul`: 0.65x the time of one sgemm at
 #: 5000 faces, the same labels on PSB 42 and the synthetic shapes). The proxy keeps BLAS's products:
-#: blocked, its NMF took 0.63x the time on one thread, but with its two candidates factorised at
-#: once in threads (:func:`multinmf.forks.thread_map`) whole runs took 1.14x the wall time (PSB 1;
-#: probably the GIL, held by the loop over the 78 block pairs of a 3000-face matrix).
+#: blocked (in square blocks then), its NMF took 0.63x the time on one thread, but with its two
+#: candidates factorised at once in threads (:func:`multinmf.forks.thread_map`) whole runs took
+#: 1.14x the wall time (PSB 1; probably the GIL, held by the loop over the 78 block pairs of a
+#: 3000-face matrix).
 PROXY_TOL = 3e-3
 PROXY_SVD = "randomized"
 #: Its iterations run on a rank-128 approximation of the affinity (:func:`multinmf.nmf.symmetric_low_rank`,

@@ -100,10 +100,9 @@ _RSVD_POWER_ITER = 2
 _HALS_MAX_INNER = 10
 # ... and stop once ||dX||^2 of a sweep <= _HALS_INNER_EPS * ||dX||^2 of the first.
 _HALS_INNER_EPS = 1e-2
-# Rows of the square blocks of symmetric_matmul: 256 KiB of float32, still in L2 cache for the
-# product with its transpose (0.63x the CPU time of one sgemm at 5000 faces and k = 6; 512 rows
-# gain nothing).
-_SYMMETRIC_BLOCK = 256
+# Rows of the panels of symmetric_matmul (the fastest of 256, 384 and 512 at 5000 faces and k = 6:
+# 0.79x the time of square 256-row blocks with the product on the other side, and 0.65x one sgemm).
+_SYMMETRIC_BLOCK = 384
 # Elements of A (as float64) per block in the one-off validation / norm pass: 512 KiB, so that a
 # block stays in L2 cache through its four reductions (whole rows per block: same sums at any size).
 _BLOCK_ELEMS = 1 << 16
@@ -154,35 +153,36 @@ class NMFResult:
 # --------------------------------------------------------------------------
 
 
-def symmetric_matmul(A: np.ndarray, X: np.ndarray, block: int = _SYMMETRIC_BLOCK) -> np.ndarray:
-    """``A @ X`` for a symmetric ``A (m, m)``, reading only the blocks on and above the diagonal.
+def symmetric_matmul(A: np.ndarray, Xt: np.ndarray, block: int = _SYMMETRIC_BLOCK) -> np.ndarray:
+    """``Xt @ A`` for a symmetric ``A (m, m)``, reading only the blocks on and above the diagonal.
 
-    Each block ``A_ij`` (block rows i <= j) adds ``A_ij X_j`` to the rows i of the product and,
-    while it is in cache, ``A_ij^T X_i`` to the rows j: about 55 % of the memory traffic of one
-    matrix product at 5000 rows. The blocks' products are in ``A.dtype``, their sums in float64.
+    Each row panel ``P = A[rows, rows.start:]`` (the diagonal block and those right of it) adds
+    ``Xt[:, rows.start:] @ P.T`` to the columns ``rows`` of the product and, while it is in cache,
+    ``Xt[:, rows] @ P`` (without the diagonal block) to the columns right of them: about 55 % of
+    the memory traffic of one matrix product at 5000 rows, in two BLAS calls a panel (a product of
+    the wide operand ``Xt (k, m)`` with a panel, the faster orientation for small k). The panels'
+    products are in ``A.dtype``, their sums in float64.
 
     Parameters
     ----------
     A : (m, m) float array
         Symmetric (only the blocks on and above the diagonal are read).
-    X : (m, k) array of ``A.dtype``
+    Xt : (k, m) array of ``A.dtype``
     block : int
-        Rows (and columns) of a block.
+        Rows of a panel.
 
     Returns
     -------
-    (m, k) float64 array
+    (k, m) float64 array
     """
     m = len(A)
-    product = np.zeros((m, X.shape[1]))
+    product = np.zeros((Xt.shape[0], m))
     for first in range(0, m, block):
-        rows = slice(first, first + block)
-        for start in range(first, m, block):
-            cols = slice(start, start + block)
-            tile = A[rows, cols]
-            product[rows] += tile @ X[cols]
-            if start > first:
-                product[cols] += tile.T @ X[rows]
+        rows, right = slice(first, first + block), slice(first + block, m)
+        panel = A[rows, first:]
+        product[:, rows] += Xt[:, first:] @ panel.T
+        if first + block < m:
+            product[:, right] += Xt[:, rows] @ panel[:, block:]
     return product
 
 
@@ -205,7 +205,7 @@ class _ImplicitS:
     def S_Ht(self, H: np.ndarray) -> np.ndarray:
         """``S @ H.T`` for ``H (k, m)``; returns (n, k) float64."""
         if self.blocked:
-            P = symmetric_matmul(self.A, np.ascontiguousarray(H.T, dtype=self.dtype))
+            P = symmetric_matmul(self.A, np.ascontiguousarray(H, dtype=self.dtype)).T
         else:
             Hc = np.ascontiguousarray(H, dtype=self.dtype)
             P = self._times(Hc.T).astype(np.float64)
@@ -216,10 +216,10 @@ class _ImplicitS:
     def Wt_S(self, Wt: np.ndarray) -> np.ndarray:
         """``W.T @ S`` given ``Wt = W.T (k, n)``; returns (k, m) float64."""
         X = Wt * self.rs[None, :] if self.rs is not None else Wt
+        if self.blocked:
+            return symmetric_matmul(self.A, np.ascontiguousarray(X, dtype=self.dtype))
         # (n, k) C-ordered operand: the fastest layouts for sgemm with C-ordered A.
         Xn = np.ascontiguousarray(X.T, dtype=self.dtype)
-        if self.blocked:
-            return np.ascontiguousarray(symmetric_matmul(self.A, Xn).T)
         if self.symmetric:
             P = self._times(Xn)  # = A^T (rs W)   (n, k)
             return np.ascontiguousarray(P.T, dtype=np.float64)

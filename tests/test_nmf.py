@@ -218,9 +218,9 @@ def test_symmetric_matmul_reads_one_triangle(m, block):
     block_of = np.arange(m) // block
     upper = A.copy()
     upper[block_of[:, None] > block_of[None, :]] = np.nan  # the blocks under the diagonal are never read
-    got = symmetric_matmul(upper, X, block)
-    assert got.dtype == np.float64 and got.shape == (m, 3)
-    np.testing.assert_allclose(got, A @ X, rtol=1e-12)
+    got = symmetric_matmul(upper, np.ascontiguousarray(X.T), block)
+    assert got.dtype == np.float64 and got.shape == (3, m)
+    np.testing.assert_allclose(got, X.T @ A, rtol=1e-12)
 
 
 def test_blocked_products_give_the_same_factorisation_up_to_rounding():
