@@ -127,6 +127,78 @@ def test_the_program_turns_numpys_huge_page_advice_off_unless_the_user_chose(pre
     assert run.stdout.split("\n")[-2] == expected
 
 
+class _Mallopt:
+    """Stands in for glibc: records the ``mallopt`` calls."""
+
+    def __init__(self):
+        self.calls = []
+
+    def mallopt(self, parameter, value):
+        self.calls.append((parameter, value))
+
+
+@pytest.fixture
+def mallopt(monkeypatch):
+    from multinmf.cli import process
+
+    fake = _Mallopt()
+    monkeypatch.setattr(process, "_glibc", lambda: fake)
+    monkeypatch.setattr(process, "_owned", True)  # as if run as the program
+    for name in ("MALLOC_MMAP_MAX_", "MALLOC_TRIM_THRESHOLD_"):
+        monkeypatch.delenv(name, raising=False)
+    return fake
+
+
+def test_a_run_in_memory_keeps_freed_memory_and_one_out_of_core_does_not(tmp_path, mallopt):
+    mesh = tmp_path / "starfish.ply"  # out of core reads binary PLY
+    assert main(["generate", "starfish", "--faces", "2000", "-o", str(mesh)]) == 0
+    out = ["-k", "3", "-o", str(tmp_path / "o.ply"), "--quiet"]
+    assert main(["segment", str(mesh), *out, "--out-of-core"]) == 0
+    assert mallopt.calls == [], "out of core, freed memory must go back to the system"
+    assert main(["segment", str(mesh), *out]) == 0
+    assert mallopt.calls == [(-4, 0), (-1, 2**31 - 1)]  # M_MMAP_MAX = 0, M_TRIM_THRESHOLD = INT_MAX
+
+
+_MMAPPED_AFTER_RUN = """
+import ctypes, sys
+import numpy as np
+from multinmf.cli import main
+sys.argv = ["multinmf", "segment", sys.argv[1], "-k", "3", "-o", sys.argv[2], "--quiet"]
+assert main() == 0
+libc = ctypes.CDLL(None)
+libc.mallinfo2.restype = type("mallinfo2", (ctypes.Structure,), {"_fields_": [(f, ctypes.c_size_t) for f in (
+    "arena", "ordblks", "smblks", "hblks", "hblkhd", "usmblks", "fsmblks", "uordblks", "fordblks", "keepcost")]})
+before = libc.mallinfo2().hblkhd
+big = np.ones(1 << 23)  # 64 MiB: mapped on its own by default
+print(libc.mallinfo2().hblkhd - before)
+"""
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's malloc: Linux only")
+def test_the_program_keeps_large_arrays_in_the_heap(starfish, tmp_path):
+    import ctypes
+
+    if not hasattr(ctypes.CDLL(None), "mallinfo2"):
+        pytest.skip("needs glibc 2.33 or later (mallinfo2)")
+    env = {key: value for key, value in os.environ.items() if not key.startswith("MALLOC_")}
+    run = subprocess.run([sys.executable, "-c", _MMAPPED_AFTER_RUN, str(starfish[0]), str(tmp_path / "o.ply")],
+                         capture_output=True, text=True, env=env)
+    assert run.returncode == 0, run.stderr
+    assert int(run.stdout.split()[-1]) == 0, "a 64 MiB array was mapped apart from the heap"
+
+
+def test_malloc_is_left_alone_when_called_from_python_or_set_by_the_user(starfish, tmp_path, mallopt, monkeypatch):
+    from multinmf.cli import process
+
+    out = ["-k", "3", "-o", str(tmp_path / "o.ply"), "--quiet"]
+    monkeypatch.setenv("MALLOC_TRIM_THRESHOLD_", "1000000")
+    assert main(["segment", str(starfish[0]), *out]) == 0
+    monkeypatch.delenv("MALLOC_TRIM_THRESHOLD_")
+    monkeypatch.setattr(process, "_owned", False)  # main(argv) from Python never takes the process over
+    assert main(["segment", str(starfish[0]), *out]) == 0
+    assert mallopt.calls == []
+
+
 def test_mixed_triangles_and_quads_get_one_label_per_file_face(tmp_path):
     # a 6 x 4 strip: quads on the left half, pairs of triangles on the right
     xs, ys = np.meshgrid(np.arange(7.0), np.arange(5.0), indexing="ij")

@@ -21,11 +21,10 @@ import threading
 from contextlib import contextmanager
 from typing import Iterator, NoReturn, Sequence
 
-import numpy as np
 
 from .. import __version__
 from ..errors import MultinmfError
-from . import cmd_batch, cmd_compare, cmd_evaluate, cmd_generate, cmd_render, cmd_segment, cmd_view
+from . import cmd_batch, cmd_compare, cmd_evaluate, cmd_generate, cmd_render, cmd_segment, cmd_view, process
 
 EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_INTERRUPTED, EXIT_TERMINATED = 0, 1, 2, 130, 143
 COMMANDS = (cmd_segment, cmd_render, cmd_view, cmd_generate, cmd_compare, cmd_evaluate, cmd_batch)
@@ -85,36 +84,17 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Run the command line; returns the exit code (0 ok, 1 failure, 2 bad input, 130 Ctrl-C,
     143 SIGTERM).
 
-    Run as the program (``argv`` None: the arguments of ``sys.argv``), it turns NumPy's huge-page
-    advice off (:func:`_without_huge_page_advice`) and freezes the objects left at the end
+    Run as the program (``argv`` None: the arguments of ``sys.argv``), it makes the process's own
+    settings (:func:`.process.take_over`) and freezes the objects left at the end
     (:func:`gc.freeze`), so that the interpreter's exit does not trace them all again: with NumPy,
     SciPy and scikit-learn loaded, those garbage collections took about 0.3 s.
     """
     if argv is None:
-        _without_huge_page_advice()
+        process.take_over()
     code = _main(argv)
     if argv is None:
         gc.freeze()
     return code
-
-
-def _without_huge_page_advice() -> None:
-    """Stop NumPy from asking the kernel for transparent huge pages for its large arrays, as
-    ``NUMPY_MADVISE_HUGEPAGE=0`` does (unless that variable is set: then it is the user's choice),
-    here and in the processes started from here (local Dask workers).
-
-    Where the kernel compacts memory synchronously for such requests (``defrag`` = ``madvise``, the
-    kernel's default), each new large array may wait for it: on this project's 2-core test machine,
-    building the half-edges of the 10.65M-face mesh took 1.9 s with the advice and 0.5 s without,
-    and whole runs took 0.82x (10.65M faces) and 0.90x (1.1M faces) the time, with the same labels.
-    """
-    if "NUMPY_MADVISE_HUGEPAGE" in os.environ:
-        return
-    os.environ["NUMPY_MADVISE_HUGEPAGE"] = "0"
-    core = np._core if hasattr(np, "_core") else np.core  # NumPy 2 renamed numpy.core
-    advise = getattr(core.multiarray, "_set_madvise_hugepage", None)
-    if advise is not None:  # NumPy's switch for the running process (the variable is read at import)
-        advise(False)
 
 
 def _main(argv: Sequence[str] | None) -> int:

@@ -17,6 +17,7 @@ from ..validation import parse_bytes
 from ..outputs import OutputSet
 from .options import (add_pipeline_options, add_scheduler_arguments, add_up_option, check_page_path,
                       check_picture_path, cluster_security, k_values, pipeline_params, positive_int)
+from .process import reuse_freed_memory
 
 
 def add_parser(commands: Any) -> argparse.ArgumentParser:
@@ -138,6 +139,7 @@ def run(args: argparse.Namespace) -> int:
             return _run_out_of_core(args, output_sets, params, security, log)
         if args.out_of_core or args.tile_faces is not None or args.tile_dir is not None:
             raise ParameterError("--out-of-core, --tile-faces and --tile-dir need --resolution multires")
+        reuse_freed_memory()
         start = time.perf_counter()
         mesh = load_mesh(args.input, max_faces=max_faces)
         load_seconds = time.perf_counter() - start
