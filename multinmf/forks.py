@@ -3,11 +3,15 @@
 the candidate affinities at full resolution (:func:`fork_map`); in threads the candidate
 affinities themselves, the proxy's factorisations of them, and the per-face passes and sorts of
 large meshes (:func:`thread_map`), whose work is NumPy element-wise passes, sorts and BLAS
-products, which release the GIL."""
+products, which release the GIL.
+
+A process that keeps freed memory for its next arrays (:func:`keep_freed_memory`) gives it back
+before each fork: a forked child's resident set counts the parent's resident pages again."""
 
 from __future__ import annotations
 
 import contextlib
+import ctypes
 import multiprocessing
 import os
 import sys
@@ -16,6 +20,11 @@ from concurrent.futures import ThreadPoolExecutor
 from typing import Any, Callable, Iterator, Sequence
 
 from threadpoolctl import threadpool_info, threadpool_limits
+
+#: glibc's ``mallopt`` parameters (malloc.h).
+_M_TRIM_THRESHOLD, _M_MMAP_MAX = -1, -4
+_INT_MAX = 2**31 - 1
+_keeping = False
 
 
 def fork_allowed() -> bool:
@@ -38,6 +47,8 @@ def usable_cpus() -> int:
 def start_child(target: Callable[..., None], *args: Any) -> multiprocessing.process.BaseProcess | None:
     """A started forked daemon process running ``target(*args)``, or None when fork fails (short of
     memory or of processes)."""
+    if _keeping:
+        _glibc().malloc_trim(0)
     child = multiprocessing.get_context("fork").Process(target=target, args=args)
     child.daemon = True
     try:
@@ -45,6 +56,39 @@ def start_child(target: Callable[..., None], *args: Any) -> multiprocessing.proc
     except OSError:
         return None
     return child
+
+
+def keep_freed_memory() -> bool:
+    """Have glibc's malloc keep the memory of freed arrays for the next ones (as
+    ``MALLOC_MMAP_MAX_=0 MALLOC_TRIM_THRESHOLD_=2147483647`` would); False where the C library is
+    not glibc.
+
+    By default every array over 32 MB gets fresh pages from the kernel and gives them back when
+    freed, and a fresh page costs a page fault: on this project's test machine, touching new
+    memory ran at 1.5 GB/s against 16 GB/s for memory already touched, and the passes over a large
+    mesh make arrays of that size by the dozen. Kept in the heap instead, whole runs took 0.66x the
+    time at 10.65M faces and 0.75x at 4.4M, with the same labels. For the command line's runs in
+    memory only (a process-wide setting): the memory that runs out of core free must go back to
+    the system.
+    """
+    global _keeping
+    libc = _glibc()
+    if libc is None:
+        return False
+    libc.mallopt(_M_MMAP_MAX, 0)
+    libc.mallopt(_M_TRIM_THRESHOLD, _INT_MAX)
+    _keeping = True
+    return True
+
+
+def _glibc() -> ctypes.CDLL | None:
+    """The process's C library if it is glibc (which has ``gnu_get_libc_version``), else None."""
+    try:
+        libc = ctypes.CDLL(None)
+        libc.gnu_get_libc_version  # noqa: B018 (an AttributeError elsewhere: musl, macOS)
+    except (OSError, AttributeError):
+        return None
+    return libc
 
 
 def fork_map(function: Callable[[Any], Any], items: Sequence[Any]) -> list[Any]:

@@ -136,13 +136,18 @@ class _Mallopt:
     def mallopt(self, parameter, value):
         self.calls.append((parameter, value))
 
+    def malloc_trim(self, pad):
+        pass
+
 
 @pytest.fixture
 def mallopt(monkeypatch):
+    from multinmf import forks
     from multinmf.cli import process
 
     fake = _Mallopt()
-    monkeypatch.setattr(process, "_glibc", lambda: fake)
+    monkeypatch.setattr(forks, "_glibc", lambda: fake)
+    monkeypatch.setattr(forks, "_keeping", False)  # restored after the test
     monkeypatch.setattr(process, "_owned", True)  # as if run as the program
     for name in ("MALLOC_MMAP_MAX_", "MALLOC_TRIM_THRESHOLD_"):
         monkeypatch.delenv(name, raising=False)

@@ -1,6 +1,8 @@
 """fork_map and thread_map: independent items computed at once (forked processes, threads), with the fallbacks."""
 
 import os
+import subprocess
+import sys
 import threading
 
 import numpy as np
@@ -89,3 +91,29 @@ def test_capped_blas_threads_cap_the_processes_and_threads():
         assert usable_cpus() == 1
         assert thread_map(in_which_thread, [1, 2])[1][0] == threading.get_ident()
         assert fork_map(where_and_what, [1, 2])[1][0] == PARENT
+
+
+_KEEP_THEN_FORK = """
+import numpy as np
+from multinmf import forks
+
+def resident_mib():
+    return int(open("/proc/self/statm").read().split()[1]) * 4096 >> 20
+
+assert forks.keep_freed_memory()
+big = np.ones(1 << 25)  # 256 MiB, touched
+del big
+kept = resident_mib()
+child = forks.start_child(int)
+child.join()
+print(kept, resident_mib())
+"""
+
+
+@pytest.mark.skipif(not forks.fork_allowed() or forks._glibc() is None, reason="glibc and fork: Linux")
+def test_freed_memory_is_kept_and_given_back_before_a_fork():
+    # in a child: the setting is process-wide
+    run = subprocess.run([sys.executable, "-c", _KEEP_THEN_FORK], capture_output=True, text=True)
+    assert run.returncode == 0, run.stderr
+    kept, after_fork = map(int, run.stdout.split())
+    assert kept - after_fork > 200, "the 256 MiB freed are kept, then given back before the fork"

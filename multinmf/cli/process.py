@@ -4,14 +4,11 @@ the call. An environment variable that sets one of them is the user's choice and
 
 from __future__ import annotations
 
-import ctypes
 import os
 
 import numpy as np
 
-#: glibc's ``mallopt`` parameters (malloc.h).
-_M_TRIM_THRESHOLD, _M_MMAP_MAX = -1, -4
-_INT_MAX = 2**31 - 1
+from ..forks import keep_freed_memory
 
 _owned = False
 
@@ -44,29 +41,7 @@ def without_huge_page_advice() -> None:
 
 
 def reuse_freed_memory() -> None:
-    """Have glibc's malloc keep the memory of freed arrays for the next ones (as
-    ``MALLOC_MMAP_MAX_=0 MALLOC_TRIM_THRESHOLD_=2147483647`` would), for a run held in memory.
-
-    By default every array over 32 MB gets fresh pages from the kernel and gives them back when
-    freed, and a fresh page costs a page fault: on this project's test machine, touching new
-    memory ran at 1.5 GB/s against 16 GB/s for memory already touched. The passes of a large mesh
-    make arrays of that size by the dozen. Kept in the heap instead, whole runs took 0.60x the time
-    at 10.65M faces (peak memory 1.14x) and 0.75x at 4.4M (1.02x), with the same labels. Not for
-    runs out of core: the memory their spilled arrays free must go back to the system.
-    """
-    if not _owned or {"MALLOC_MMAP_MAX_", "MALLOC_TRIM_THRESHOLD_"} & os.environ.keys():
-        return
-    libc = _glibc()
-    if libc is not None:
-        libc.mallopt(_M_MMAP_MAX, 0)
-        libc.mallopt(_M_TRIM_THRESHOLD, _INT_MAX)
-
-
-def _glibc() -> ctypes.CDLL | None:
-    """The process's C library if it is glibc (which has ``gnu_get_libc_version``), else None."""
-    try:
-        libc = ctypes.CDLL(None)
-        libc.gnu_get_libc_version  # noqa: B018 (an AttributeError elsewhere: musl, macOS)
-    except (OSError, AttributeError):
-        return None
-    return libc
+    """Keep freed memory for the next arrays (:func:`multinmf.forks.keep_freed_memory`), for a run
+    held in memory, unless ``MALLOC_MMAP_MAX_`` or ``MALLOC_TRIM_THRESHOLD_`` is set."""
+    if _owned and not {"MALLOC_MMAP_MAX_", "MALLOC_TRIM_THRESHOLD_"} & os.environ.keys():
+        keep_freed_memory()
