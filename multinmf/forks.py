@@ -66,8 +66,8 @@ def keep_freed_memory() -> bool:
     By default every array over 32 MB gets fresh pages from the kernel and gives them back when
     freed, and a fresh page costs a page fault: on this project's test machine, touching new
     memory ran at 1.5 GB/s against 16 GB/s for memory already touched, and the passes over a large
-    mesh make arrays of that size by the dozen. Kept in the heap instead, whole runs took 0.66x the
-    time at 10.65M faces and 0.75x at 4.4M, with the same labels. For the command line's runs in
+    mesh make arrays of that size by the dozen. Kept in the heap instead, whole runs took 0.72x the
+    time at 10.65M faces and 0.74x at 4.4M, with the same labels. For the command line's runs in
     memory only (a process-wide setting): the memory that runs out of core free must go back to
     the system.
     """
