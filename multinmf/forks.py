@@ -6,7 +6,8 @@ large meshes (:func:`thread_map`), whose work is NumPy element-wise passes, sort
 products, which release the GIL.
 
 A process that keeps freed memory for its next arrays (:func:`keep_freed_memory`) gives it back
-before each fork: a forked child's resident set counts the parent's resident pages again."""
+before each fork (:func:`give_back_freed_memory`): a forked child's resident set counts the
+parent's resident pages again."""
 
 from __future__ import annotations
 
@@ -47,8 +48,7 @@ def usable_cpus() -> int:
 def start_child(target: Callable[..., None], *args: Any) -> multiprocessing.process.BaseProcess | None:
     """A started forked daemon process running ``target(*args)``, or None when fork fails (short of
     memory or of processes)."""
-    if _keeping:
-        _glibc().malloc_trim(0)
+    give_back_freed_memory()
     child = multiprocessing.get_context("fork").Process(target=target, args=args)
     child.daemon = True
     try:
@@ -67,9 +67,8 @@ def keep_freed_memory() -> bool:
     freed, and a fresh page costs a page fault: on this project's test machine, touching new
     memory ran at 1.5 GB/s against 16 GB/s for memory already touched, and the passes over a large
     mesh make arrays of that size by the dozen. Kept in the heap instead, whole runs took 0.72x the
-    time at 10.65M faces and 0.74x at 4.4M, with the same labels. For the command line's runs in
-    memory only (a process-wide setting): the memory that runs out of core free must go back to
-    the system.
+    time at 10.65M faces and 0.74x at 4.4M, with the same labels. For the command line's runs only
+    (a process-wide setting).
     """
     global _keeping
     libc = _glibc()
@@ -79,6 +78,13 @@ def keep_freed_memory() -> bool:
     libc.mallopt(_M_TRIM_THRESHOLD, _INT_MAX)
     _keeping = True
     return True
+
+
+def give_back_freed_memory() -> None:
+    """Give the freed memory kept (:func:`keep_freed_memory`) back to the system: before a fork, and
+    where a run out of core has spilled arrays to files or finished its tiles."""
+    if _keeping:
+        _glibc().malloc_trim(0)
 
 
 def _glibc() -> ctypes.CDLL | None:

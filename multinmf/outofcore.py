@@ -40,6 +40,7 @@ from .affinity import AffinityProblem
 from .decimate import decimate_part_blocks
 from .errors import MemoryBudgetError
 from .factorize import Factorization
+from .forks import give_back_freed_memory
 from .formats.ply import BinaryPly
 from .labels import MAX_PATCH_FRACTION, merge_region_graph, number_by_area
 from .mesh import Mesh, block_geometry, blocks, dense_ids, lowest_index_at_position, scale_exponent
@@ -258,6 +259,7 @@ def spilled(run: OutOfCoreRun, directory: Path) -> Iterator[None]:
         np.save(path, held[name])
     del held
     _replace_per_vertex(run, {name: np.load(path, mmap_mode="r") for name, path in paths.items()})
+    give_back_freed_memory()  # the arrays' pages, if kept, would be resident beside their maps
     try:
         yield
     finally:
@@ -334,6 +336,7 @@ def segment_tiles(run: OutOfCoreRun, segmentation: ProxySegmentation, tiles: lis
                   replace(params, affinity=problem.kind))
     with timer.stage("refine"):
         results = map_tiles(map_function, tiles, job, params.progress)
+    give_back_freed_memory()  # the stitching reads the tiles' labels through maps
     with timer.stage("labels"):
         labels = stitch(results, run.mesh.n_faces, k, params, run.total_area)
     timings = {**run.timer.seconds, **{f"proxy_{n}": s for n, s in run.problems[0].timings.items()},

@@ -135,11 +135,11 @@ def run(args: argparse.Namespace) -> int:
         if args.resolution == "full" and declared is not None:  # the dense matrix binds: refuse from the header
             check_memory(declared, args.max_memory, copies=2 if args.affinity == "adaptive" else 1)
         over = args.max_faces is None and declared is not None and declared > max_faces and _binary_ply(args.input)
+        reuse_freed_memory()
         if args.resolution == "multires" and (args.out_of_core or over):
             return _run_out_of_core(args, output_sets, params, security, log)
         if args.out_of_core or args.tile_faces is not None or args.tile_dir is not None:
             raise ParameterError("--out-of-core, --tile-faces and --tile-dir need --resolution multires")
-        reuse_freed_memory()
         start = time.perf_counter()
         mesh = load_mesh(args.input, max_faces=max_faces)
         load_seconds = time.perf_counter() - start

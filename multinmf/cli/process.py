@@ -41,7 +41,7 @@ def without_huge_page_advice() -> None:
 
 
 def reuse_freed_memory() -> None:
-    """Keep freed memory for the next arrays (:func:`multinmf.forks.keep_freed_memory`), for a run
-    held in memory, unless ``MALLOC_MMAP_MAX_`` or ``MALLOC_TRIM_THRESHOLD_`` is set."""
+    """Keep freed memory for the next arrays (:func:`multinmf.forks.keep_freed_memory`), unless
+    ``MALLOC_MMAP_MAX_`` or ``MALLOC_TRIM_THRESHOLD_`` is set."""
     if _owned and not {"MALLOC_MMAP_MAX_", "MALLOC_TRIM_THRESHOLD_"} & os.environ.keys():
         keep_freed_memory()
