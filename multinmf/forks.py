@@ -68,7 +68,8 @@ def keep_freed_memory() -> bool:
     memory ran at 1.5 GB/s against 16 GB/s for memory already touched, and the passes over a large
     mesh make arrays of that size by the dozen. Kept in the heap instead, whole runs took 0.72x the
     time at 10.65M faces and 0.74x at 4.4M, with the same labels. For the command line's runs only
-    (a process-wide setting).
+    (a process-wide setting); a run out of core gives the memory back (:func:`give_back_freed_memory`)
+    where its budget needs it.
     """
     global _keeping
     libc = _glibc()

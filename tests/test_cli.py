@@ -128,7 +128,7 @@ def test_the_program_turns_numpys_huge_page_advice_off_unless_the_user_chose(pre
 
 
 class _Mallopt:
-    """Stands in for glibc: records the ``mallopt`` calls."""
+    """Stands in for glibc: records the ``mallopt`` and ``malloc_trim`` calls."""
 
     def __init__(self):
         self.calls = []
@@ -137,7 +137,7 @@ class _Mallopt:
         self.calls.append((parameter, value))
 
     def malloc_trim(self, pad):
-        pass
+        self.calls.append(("trim", pad))
 
 
 @pytest.fixture
@@ -154,14 +154,21 @@ def mallopt(monkeypatch):
     return fake
 
 
-def test_a_run_in_memory_keeps_freed_memory_and_one_out_of_core_does_not(tmp_path, mallopt):
+KEEP = [(-4, 0), (-1, 2**31 - 1)]  # M_MMAP_MAX = 0, M_TRIM_THRESHOLD = INT_MAX
+
+
+def test_a_run_keeps_freed_memory_and_out_of_core_gives_it_back_before_its_maps(tmp_path, mallopt, monkeypatch):
+    from multinmf import distances
+
     mesh = tmp_path / "starfish.ply"  # out of core reads binary PLY
     assert main(["generate", "starfish", "--faces", "2000", "-o", str(mesh)]) == 0
     out = ["-k", "3", "-o", str(tmp_path / "o.ply"), "--quiet"]
-    assert main(["segment", str(mesh), *out, "--out-of-core"]) == 0
-    assert mallopt.calls == [], "out of core, freed memory must go back to the system"
     assert main(["segment", str(mesh), *out]) == 0
-    assert mallopt.calls == [(-4, 0), (-1, 2**31 - 1)]  # M_MMAP_MAX = 0, M_TRIM_THRESHOLD = INT_MAX
+    assert mallopt.calls[:2] == KEEP
+    mallopt.calls.clear()
+    monkeypatch.setattr(distances, "start_child", lambda *args: None)  # no forks: only the out-of-core trims
+    assert main(["segment", str(mesh), *out, "--out-of-core"]) == 0
+    assert mallopt.calls == [*KEEP, ("trim", 0), ("trim", 0)], "after spilling, and after the tiles"
 
 
 _MMAPPED_AFTER_RUN = """

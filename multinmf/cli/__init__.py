@@ -21,7 +21,6 @@ import threading
 from contextlib import contextmanager
 from typing import Iterator, NoReturn, Sequence
 
-
 from .. import __version__
 from ..errors import MultinmfError
 from . import cmd_batch, cmd_compare, cmd_evaluate, cmd_generate, cmd_render, cmd_segment, cmd_view, process
