@@ -135,8 +135,7 @@ def _smooth_log(log_sdf: np.ndarray, valid: np.ndarray, graph: Any) -> np.ndarra
             break
         count = A @ known
         fill = (known == 0) & (count > 0)
-        if not fill.any():
-            x[known == 0] = np.median(x[known > 0])
+        if not fill.any():  # the rest has no known neighbour: it takes the median below
             break
         x[fill] = (A @ (x * known))[fill] / count[fill]
         known[fill] = 1.0
