@@ -25,7 +25,8 @@ from threadpoolctl import threadpool_info, threadpool_limits
 #: glibc's ``mallopt`` parameters (malloc.h).
 _M_TRIM_THRESHOLD, _M_MMAP_MAX = -1, -4
 _INT_MAX = 2**31 - 1
-_keeping = False
+#: The C library that keeps freed memory (:func:`keep_freed_memory`), None until then.
+_keeping: ctypes.CDLL | None = None
 
 
 def fork_allowed() -> bool:
@@ -77,15 +78,15 @@ def keep_freed_memory() -> bool:
         return False
     libc.mallopt(_M_MMAP_MAX, 0)
     libc.mallopt(_M_TRIM_THRESHOLD, _INT_MAX)
-    _keeping = True
+    _keeping = libc
     return True
 
 
 def give_back_freed_memory() -> None:
     """Give the freed memory kept (:func:`keep_freed_memory`) back to the system: before a fork, and
     where a run out of core has spilled arrays to files or finished its tiles."""
-    if _keeping:
-        _glibc().malloc_trim(0)
+    if _keeping is not None:
+        _keeping.malloc_trim(0)
 
 
 def _glibc() -> ctypes.CDLL | None:

@@ -147,7 +147,7 @@ def mallopt(monkeypatch):
 
     fake = _Mallopt()
     monkeypatch.setattr(forks, "_glibc", lambda: fake)
-    monkeypatch.setattr(forks, "_keeping", False)  # restored after the test
+    monkeypatch.setattr(forks, "_keeping", None)  # restored after the test
     monkeypatch.setattr(process, "_owned", True)  # as if run as the program
     for name in ("MALLOC_MMAP_MAX_", "MALLOC_TRIM_THRESHOLD_"):
         monkeypatch.delenv(name, raising=False)
