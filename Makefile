@@ -12,10 +12,13 @@ BENCH_ARGS ?=
 
 .PHONY: install test demo segment gallery timing bench evaluate experiments clean
 
+# The bytecode is compiled here, as a non-editable install has it: where Python may not write it
+# (PYTHONDONTWRITEBYTECODE), every run would compile the package again (0.1 to 0.2 s a run).
 $(BIN)/multinmf: pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
 	$(BIN)/python -m pip install --quiet -e ".[test,plot]"
+	$(BIN)/python -m compileall -q multinmf
 	touch $@
 
 install: $(BIN)/multinmf

@@ -39,12 +39,12 @@ The baseline (``--baseline REF``; default the commit recorded by the previous re
 else ``HEAD``) is exported with ``git archive REF | tar -x`` into a temporary folder (the
 checkout's git state is not touched) and run as ``PYTHONPATH=FOLDER python -m multinmf segment``;
 the new code (and the second option set of a comparing row) runs the same way with
-``PYTHONPATH=<repo>``, all from a scratch folder. Every case runs ``--repeats`` times per version,
-the second version (baseline or second option set) and new alternating (the second first on odd
-repeats, new first on even ones), so that both see the same machine load. Per run: wall seconds
-(process start to exit), peak memory, the per-stage seconds of the JSON summary and its tile count
-(out of core); per case: the Rand index of the two ``.seg`` files (agreement, 1 = same partition)
-and whether they are identical.
+``PYTHONPATH=<repo>``, all from a scratch folder, each with its bytecode compiled first. Every
+case runs ``--repeats`` times per version, the second version (baseline or second option set)
+and new alternating (the second first on odd repeats, new first on even ones), so that both see
+the same machine load. Per run: wall seconds (process start to exit), peak memory, the per-stage
+seconds of the JSON summary and its tile count (out of core); per case: the Rand index of the two
+``.seg`` files (agreement, 1 = same partition) and whether they are identical.
 
 Peak memory is the largest sum of the resident sets of the run's whole process tree (the Dask
 worker processes of ``--workers`` included), sampled every 50 ms (:func:`common.run_measured`), or
@@ -178,8 +178,11 @@ class Version:
     def env(self) -> dict[str, str]:
         return {**os.environ, "PYTHONPATH": str(self.source)}
 
-    def check(self, scratch: Path) -> None:
-        """Exit unless ``python -m multinmf`` from ``scratch`` imports the package of ``source``."""
+    def prepare(self, scratch: Path) -> None:
+        """Compile the package's bytecode, as an installed package has it (Python may not be
+        allowed to write it: ``PYTHONDONTWRITEBYTECODE``), then exit unless ``python -m multinmf``
+        from ``scratch`` imports the package of ``source``."""
+        subprocess.run([sys.executable, "-m", "compileall", "-q", str(self.source / "multinmf")], check=True)
         out = subprocess.run([sys.executable, "-c", "import multinmf; print(multinmf.__file__)"],
                              env=self.env(), cwd=scratch, capture_output=True, text=True)
         found = out.stdout.strip()
@@ -780,7 +783,7 @@ def main(argv: list[str] | None = None) -> int:
             versions["baseline"] = Version("baseline", work / "baseline")
             common.log(f"baseline {ref} = {baseline[:12]} exported to {work / 'baseline'}")
         for version in versions.values():
-            version.check(work)
+            version.prepare(work)
         cases = [case for name in args.rows for case in cases_of(ROWS[name], args, cache, work)]
         output_key = hashlib.sha1(str(args.output.resolve()).encode()).hexdigest()[:10]
         checkpoint = common.Checkpoint(cache / f"checkpoint-{output_key}.jsonl", snapshot.fingerprint,

@@ -103,6 +103,11 @@ _HALS_INNER_EPS = 1e-2
 # Rows of the panels of symmetric_matmul (the fastest of 256, 384 and 512 at 5000 faces and k = 6:
 # 0.79x the time of square 256-row blocks with the product on the other side, and 0.65x one sgemm).
 _SYMMETRIC_BLOCK = 384
+# ... and the factor's rows are padded with zeros to a multiple of this: OpenBLAS's sgemm takes
+# them four at a time and its kernels for a remainder of 1-3 rows are slower than a full four
+# (k = 6 padded to 8: 0.84x the time of the product; 3 to 4: 0.63x). One row stays a matrix-vector
+# product, which is faster still.
+_FACTOR_ROWS_MULTIPLE = 4
 # Elements of A (as float64) per block in the one-off validation / norm pass: 512 KiB, so that a
 # block stays in L2 cache through its four reductions (whole rows per block: same sums at any size).
 _BLOCK_ELEMS = 1 << 16
@@ -160,8 +165,9 @@ def symmetric_matmul(A: np.ndarray, Xt: np.ndarray, block: int = _SYMMETRIC_BLOC
     ``Xt[:, rows.start:] @ P.T`` to the columns ``rows`` of the product and, while it is in cache,
     ``Xt[:, rows] @ P`` (without the diagonal block) to the columns right of them: about 55 % of
     the memory traffic of one matrix product at 5000 rows, in two BLAS calls a panel (a product of
-    the wide operand ``Xt (k, m)`` with a panel, the faster orientation for small k). The panels'
-    products are in ``A.dtype``, their sums in float64.
+    the wide operand ``Xt (k, m)`` with a panel, the faster orientation for small k; its rows padded
+    with zeros to a multiple of four, which BLAS multiplies faster). The panels' products are in
+    ``A.dtype``, their sums in float64.
 
     Parameters
     ----------
@@ -175,15 +181,18 @@ def symmetric_matmul(A: np.ndarray, Xt: np.ndarray, block: int = _SYMMETRIC_BLOC
     -------
     (k, m) float64 array
     """
-    m = len(A)
-    product = np.zeros((Xt.shape[0], m))
+    m, k = len(A), len(Xt)
+    padded = k if k == 1 else -(-k // _FACTOR_ROWS_MULTIPLE) * _FACTOR_ROWS_MULTIPLE
+    if padded > k:
+        Xt = np.concatenate([Xt, np.zeros((padded - k, m), Xt.dtype)])
+    product = np.zeros((padded, m))
     for first in range(0, m, block):
         rows, right = slice(first, first + block), slice(first + block, m)
         panel = A[rows, first:]
         product[:, rows] += Xt[:, first:] @ panel.T
         if first + block < m:
             product[:, right] += Xt[:, rows] @ panel[:, block:]
-    return product
+    return product[:k]
 
 
 class _ImplicitS:

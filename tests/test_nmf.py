@@ -212,14 +212,15 @@ def test_objective_never_increases_long_run_float32(solver):
 
 
 @pytest.mark.parametrize("m,block", [(1, 1), (7, 3), (40, 8), (40, 40), (41, 64)])
-def test_symmetric_matmul_reads_one_triangle(m, block):
+@pytest.mark.parametrize("k", [1, 3, 4, 6])  # 3 and 6 are multiplied padded with zero rows
+def test_symmetric_matmul_reads_one_triangle(m, block, k):
     A = random_matrix(m, m, m, symmetric=True)
-    X = np.random.default_rng(m).random((m, 3))
+    X = np.random.default_rng(m).random((m, k))
     block_of = np.arange(m) // block
     upper = A.copy()
     upper[block_of[:, None] > block_of[None, :]] = np.nan  # the blocks under the diagonal are never read
     got = symmetric_matmul(upper, np.ascontiguousarray(X.T), block)
-    assert got.dtype == np.float64 and got.shape == (3, m)
+    assert got.dtype == np.float64 and got.shape == (k, m) and got.flags.c_contiguous
     np.testing.assert_allclose(got, X.T @ A, rtol=1e-12)
 
 
