@@ -20,6 +20,10 @@ PARALLEL_MIN_FACES, _MIN_ROWS_PER_PROCESS = 1000, 500
 #: independent set around them) holds at most 1/16 of the faces, so that the processes get their
 #: shares evenly, and a quarter of ``block_bytes`` in float64 rows.
 _GROUPS_AT_LEAST, _GROUPS_PER_BLOCK = 16, 4
+#: The faces of the set left over are Dijkstra sources in tasks of a group's this-many-th part, so
+#: that they even out the processes' shares (in whole groups, the two processes' shares of PSB 42 at
+#: 5000 faces were 1872 and 1551 sources: 1.31 s and 1.08 s).
+_LEFT_OVER_PARTS = 8
 #: Rows of a block that stays in the processor's cache from one elementwise pass to the next.
 CACHE_BLOCK_BYTES = 1 << 20
 
@@ -84,9 +88,7 @@ def geodesic_distances(
         tasks, filled = [_Task(sources[first:first + rows]) for first in range(0, len(sources), rows)], independent
     workers = min(workers, len(tasks))
     out = anonymous_matrix(m)
-    done = np.cumsum([len(task.sources) for task in tasks])
-    bounds = [0, *np.searchsorted(done, np.arange(1, workers) * done[-1] / workers) + 1, len(tasks)]
-    shares = [tasks[first:last] for first, last in zip(bounds, bounds[1:])]
+    shares = _balanced_shares(tasks, workers)
     children = [start_child(_child_rows, csr, out, share) for share in shares[1:]]
     with reaped(children):
         _dijkstra_rows(csr, out, shares[0], progress)
@@ -143,8 +145,20 @@ def _exact_tasks(csr: sp.csr_matrix, independent: np.ndarray, group: int) -> lis
     by_group = np.split(derived, np.searchsorted(lowest[derived], np.arange(1, -(-len(sources) // group))))
     tasks = [_Task(sources[first:first + group], faces)
              for first, faces in zip(range(0, len(sources), group), by_group)]
-    left = np.flatnonzero(independent & ~derivable)
-    return tasks + [_Task(left[first:first + group]) for first in range(0, len(left), group)]
+    left, small = np.flatnonzero(independent & ~derivable), max(1, group // _LEFT_OVER_PARTS)
+    return tasks + [_Task(left[first:first + small]) for first in range(0, len(left), small)]
+
+
+def _balanced_shares(tasks: Sequence[_Task], workers: int) -> list[list[_Task]]:
+    """``tasks`` shared out among ``workers`` processes, each task in turn from the most sources
+    to the fewest going to the share with the fewest sources so far (derived rows are not counted:
+    one takes about an eighth of the time of a Dijkstra row)."""
+    shares, sources = [[] for _ in range(workers)], np.zeros(workers, dtype=np.int64)
+    for index in sorted(range(len(tasks)), key=lambda index: -len(tasks[index].sources)):
+        fewest = int(np.argmin(sources))
+        shares[fewest].append(tasks[index])
+        sources[fewest] += len(tasks[index].sources)
+    return shares
 
 
 def anonymous_matrix(m: int) -> np.ndarray:

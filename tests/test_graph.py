@@ -132,6 +132,19 @@ def test_rows_shared_among_processes_equal_one_process_and_floyd_warshall(worker
     np.testing.assert_allclose(shared[finite], reference[finite], rtol=1e-6)
 
 
+@pytest.mark.parametrize("sizes", [[312] * 11 + [32] * 12, [5, 1, 1, 1], [7], [3, 3, 3, 3, 3]])
+@pytest.mark.parametrize("workers", [1, 2, 3])
+def test_every_task_goes_to_one_share_and_the_shares_differ_by_at_most_the_largest_task(sizes, workers):
+    tasks = [distances_module._Task(np.arange(size)) for size in sizes]
+    shares = distances_module._balanced_shares(tasks, workers)
+    assert len(shares) == workers
+    assert sorted(map(id, (task for share in shares for task in share))) == sorted(map(id, tasks))
+    sources = [sum(len(task.sources) for task in share) for share in shares]
+    assert max(sources) - min(sources) <= max(sizes)
+    if sizes[0] == 312 and workers == 2:  # the smaller tasks even out the groups: PSB 42's case
+        assert max(sources) - min(sources) <= 32
+
+
 @pytest.mark.parametrize("failure", [("_child_rows", lambda *args: os._exit(3)),  # the process dies
                                      ("start_child", lambda *args: None)])  # no process to be had
 def test_rows_of_a_process_that_failed_are_computed_by_the_caller(monkeypatch, failure):
