@@ -17,7 +17,10 @@ plus the old eigengap of the proxy's normalised affinity, every constant k, and 
 first model of each category in ``models.tsv``) to maximise ``in range - 2 * RI`` (``in range``:
 the fraction of models whose region count lies within their human segment counts) averaged over
 the value and the two grid values on either side (so a lucky spike does not win over a plateau),
-and confirmed on the **held-out half** (the other models). Writes ``auto_k.md``.
+and confirmed on the **held-out half** (the other models). A second table rotates that split over
+three folds (fold j: the j-th model of each category), choosing on two folds and scoring the
+third, so that every model is held out once and the choice rests on two thirds of the models.
+Writes ``auto_k.md``.
 
 The region counts and RI here are of the projected proxy labels; ``multinmf evaluate -k auto``
 scores the whole pipeline (with refinement) and is what the README reports.
@@ -131,12 +134,39 @@ def best_value(family: str, feature: str, models: list[dict], reach: int = 2) ->
     return float(values[int(np.argmax(smoothed))])
 
 
-def report(models: list[dict]) -> str:
-    first = {}
+def folds(models: list[dict], n_folds: int = 3) -> list[list[dict]]:
+    """Fold j: the j-th model of each category (in ``models.tsv`` order); fold 0 is the choice half."""
+    seen: dict[str, int] = {}
+    split: list[list[dict]] = [[] for _ in range(n_folds)]
     for features in models:
-        first.setdefault(features["category"], features["id"])
-    choice = [m for m in models if m["id"] in first.values()]
-    held = [m for m in models if m["id"] not in first.values()]
+        position = seen.get(features["category"], 0)
+        seen[features["category"]] = position + 1
+        split[position % n_folds].append(features)
+    return split
+
+
+def three_fold_rows(models: list[dict]) -> list[list]:
+    """Per family and feature: the values chosen with each fold held out, and the held-out folds'
+    outcomes pooled over all models (every model scored once, by a rule not chosen on it)."""
+    split = folds(models)
+    rows = []
+    for family in FAMILIES:
+        for feature in FEATURES:
+            chosen, hits, errors = [], [], []
+            for held in range(len(split)):
+                rest = [m for fold, group in enumerate(split) if fold != held for m in group]
+                value = best_value(family, feature, rest)
+                chosen.append(f"{value:g}")
+                in_range, error = outcome(split[held], rule(family, feature, value))
+                hits.append(in_range * len(split[held]))
+                errors.append(error * len(split[held]))
+            rows.append([f"{family} {feature}", ", ".join(chosen), sum(hits) / len(models), sum(errors) / len(models)])
+    return rows
+
+
+def report(models: list[dict]) -> str:
+    choice, *rest = folds(models)
+    held = [m for group in rest for m in group]
 
     def row(name: str, pick: Callable[[dict], int]) -> list:
         results = [outcome(group, pick) for group in (choice, held, models)]
@@ -169,6 +199,12 @@ def report(models: list[dict]) -> str:
         "human segmentation. Each family's parameter maximises `in range - 2 RI` on the choice half, averaged "
         "over the value and two grid values either side.\n",
         common.markdown_table(header, rows, digits=[0, 2, 3, 2, 3, 2, 3]),
+        "\n## Three folds\n",
+        "Fold j holds the j-th model of each category. Each family's parameter is chosen as above on two "
+        "folds and scored on the third; the values chosen with fold 0, 1 and 2 held out, and the three "
+        "held-out folds' outcomes pooled (every model scored once, by a rule chosen without it).\n",
+        common.markdown_table(["rule", "chosen (fold 0, 1, 2 held out)", "held out: in range", "held out: RI"],
+                              three_fold_rows(models), digits=[0, 0, 2, 3]),
         "\n## The default rule per category\n",
         common.markdown_table(["category", "regions (auto)", "human counts", "eigengap k", "RI"], per_category,
                               digits=[0, 0, 0, 0, 3]),
